@@ -1,0 +1,376 @@
+"""Typed recipes: every number of a run lives in one TOML file parsed into frozen dataclasses.
+
+Defaults are the paper's values (Appendix A) so that ``recipes/paper.toml`` stays short and the
+embedded recipes state only what they shrink. Unknown keys and ill-typed values are errors that
+name the key. The resolved recipe (every field, defaults included) and its hash travel into every
+output so that a resuming or consuming step can check it is looking at the same configuration.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import tomli_w
+
+from .errors import UserError
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """The embedded `homes` benchmark: scene sets, camera and motion limits."""
+
+    height: int = 160  # backbone frame height (pixels)
+    width: int = 320  # backbone frame width (pixels)
+    hfov_deg: float = 70.0  # GN-Bench horizontal field of view
+    camera_height_m: float = 1.25
+    wall_height_m: float = 2.6
+    map_resolution_m: float = 0.05  # occupancy pixel size, GN-Bench's
+    agent_dilation_px: int = 4  # execution checks against the 4-pixel-dilated occupancy
+    success_distance_m: float = 3.0  # GN-Bench's success radius
+
+
+@dataclass(frozen=True)
+class ExpertConfig:
+    """A* expert, smoothing and the resampling that defines one action."""
+
+    action_spacing_m: float = 0.25  # metres between consecutive resampled trajectory samples
+    plan_dilation_px: int = 6  # plan with a margin beyond the execution dilation
+    smoothing_passes: int = 3
+    smoothing_window: int = 5
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Closed-loop evaluation (paper Appendix B)."""
+
+    seen_episodes: int = 1000  # evaluate on the first N episodes of the frozen seen split
+    unseen_episodes: int = 5000
+    execute_actions: int = 8  # at most the first 8 returned actions are executed
+    stop_translation_m: float = 0.15  # STOP when the block's translation is below this
+    stop_component_eps: float = 1e-3  # STOP at an action whose |components| are all at most this
+    max_replans: int = 60  # cap on replanning steps per episode
+    seed: int = 1140
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Demonstration collection and shard format."""
+
+    tasks: int = 16000
+    tasks_per_shard: int = 64
+    image_format: Literal["png", "jpeg"] = "jpeg"
+    jpeg_quality: int = 95
+    task_seed: int = 7
+
+
+@dataclass(frozen=True)
+class VaeConfig:
+    """Causal video autoencoder: 1 + 4k frames -> 1 + k latents, spatial stride `spatial_stride`."""
+
+    kind: Literal["embedded", "wan2.2"] = "wan2.2"
+    latent_channels: int = 48
+    temporal_stride: int = 4
+    spatial_stride: int = 16
+    base_channels: int = 160
+    pretrain_steps: int = 0
+    pretrain_batch: int = 8
+    pretrain_lr: float = 1e-3
+
+
+@dataclass(frozen=True)
+class GeometryConfig:
+    """Frozen feed-forward multi-view geometry encoder (VGGT-style)."""
+
+    kind: Literal["embedded", "vggt-omega"] = "vggt-omega"
+    image_size: int = 512
+    patch_size: int = 16
+    width: int = 1024
+    depth: int = 24  # frame/global block pairs
+    heads: int = 16
+    registers: int = 16
+    levels: tuple[int, ...] = (4, 11, 17, 23)  # zero-based block outputs the adapter reads
+    pretrain_steps: int = 0
+    pretrain_batch: int = 4
+    pretrain_lr: float = 3e-4
+
+
+@dataclass(frozen=True)
+class AdapterConfig:
+    """3D Scene-to-Token Adapter (paper Sec. 3.3, Table 3)."""
+
+    width: int = 512  # d_s
+    lattice: tuple[int, int, int] = (9, 5, 10)  # T_c x H_c x W_c
+    resample_layers: int = 2  # R
+    heads: int = 8
+    points: int = 8
+    refine_blocks: int = 2
+    fourier_bands: int = 8
+
+
+@dataclass(frozen=True)
+class DitConfig:
+    """World-action DiT with Wan2.2-TI2V-5B dimensions by default."""
+
+    dim: int = 3072
+    layers: int = 30
+    heads: int = 24
+    ffn_dim: int = 14336
+    freq_dim: int = 256
+    patch: tuple[int, int, int] = (1, 2, 2)
+    text_dim: int = 4096
+    text_len: int = 512
+    image_tokens: int = 257
+    eps: float = 1e-6
+    action_hidden: int = 1024
+
+
+@dataclass(frozen=True)
+class ContextConfig:
+    """Text and current-image encoders feeding the DiT's cross-attention."""
+
+    kind: Literal["embedded", "umt5-clip"] = "umt5-clip"
+    width: int = 256
+    layers: int = 2
+    heads: int = 4
+    vocab_size: int = 4096
+    image_patch: int = 16
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """The assembled world-action model; `variant` chooses the history prefix."""
+
+    variant: Literal["3d", "2d"] = "3d"
+    history: int = 33  # K
+    blocks: int = 4  # B
+    frames_per_block: int = 8  # N_v
+    actions_per_block: int = 8  # N_a
+    action_dims: int = 3
+    action_width: int = 32  # d_a, zero-padded
+    action_scale: float = 4.0  # s_a
+    vae: VaeConfig = field(default_factory=VaeConfig)
+    geometry: GeometryConfig = field(default_factory=GeometryConfig)
+    adapter: AdapterConfig = field(default_factory=AdapterConfig)
+    dit: DitConfig = field(default_factory=DitConfig)
+    context: ContextConfig = field(default_factory=ContextConfig)
+
+
+@dataclass(frozen=True)
+class FlowConfig:
+    """Flow matching schedule, loss weighting, sampling (paper Appendix A.3)."""
+
+    shift: float = 5.0
+    train_timesteps: int = 1000
+    sample_steps: int = 16
+    cfg_scale: float = 5.0
+    cond_dropout: float = 0.1
+    action_loss_weight: float = 1.0  # lambda_a
+
+
+@dataclass(frozen=True)
+class SftConfig:
+    """Stage I and II optimisation (paper Appendix A.4)."""
+
+    lr: float = 1e-5
+    betas: tuple[float, float] = (0.95, 0.999)
+    eps: float = 1e-8
+    weight_decay: float = 1e-5
+    warmup_ratio: float = 0.05
+    grad_clip: float = 1.0
+    stage1_epochs: int = 20
+    stage2_epochs: int = 5
+    batch_size: int = 192
+    checkpoint_every: int = 500
+    num_workers: int = 0
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class GrpoConfig:
+    """Stage III Counterfactual DanceGRPO (paper Appendix A.5)."""
+
+    lr: float = 5e-6
+    updates: int = 1500
+    condition_batch: int = 64
+    branches: int = 4  # H
+    strata: tuple[tuple[int, ...], ...] = ((0, 1, 2), (6,), (10,), (13, 14, 15))
+    eta_visual: float = 0.70
+    eta_action: float = 0.20
+    adv_eps: float = 1e-4
+    clip_visual: float = 5e-4
+    clip_action: float = 0.01
+    lambda_act: float = 0.25
+    lambda_stop: float = 0.50
+    chunk_weights: tuple[float, ...] = (8 / 15, 4 / 15, 2 / 15, 1 / 15)
+    records: int = 96000
+    checkpoint_every: int = 100
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """A whole run's configuration."""
+
+    name: str = "paper"
+    sim: SimConfig = field(default_factory=SimConfig)
+    expert: ExpertConfig = field(default_factory=ExpertConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    flow: FlowConfig = field(default_factory=FlowConfig)
+    sft: SftConfig = field(default_factory=SftConfig)
+    grpo: GrpoConfig = field(default_factory=GrpoConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return _to_plain(self)
+
+    def to_toml(self) -> str:
+        return tomli_w.dumps(self.to_dict())
+
+    @property
+    def hash(self) -> str:
+        """Stable 16-hex digest of the resolved recipe (canonical JSON of every field)."""
+        canonical = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(canonical.encode()).hexdigest()[:16]
+
+    def replace(self, **changes: Any) -> "Recipe":
+        return dataclasses.replace(self, **changes)
+
+    def with_variant(self, variant: str | None) -> "Recipe":
+        """The same recipe with `model.variant` set (the CLI's ``--variant``)."""
+        if variant is None or variant == self.model.variant:
+            return self
+        if variant not in ("3d", "2d"):
+            raise UserError(f"--variant must be '3d' or '2d', got {variant!r}")
+        return self.replace(model=dataclasses.replace(self.model, variant=variant))
+
+
+def _to_plain(value: Any) -> Any:
+    if dataclasses.is_dataclass(value):
+        return {f.name: _to_plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, tuple):
+        return [_to_plain(v) for v in value]
+    return value
+
+
+def _coerce(value: Any, annotation: Any, key: str) -> Any:
+    origin = typing.get_origin(annotation)
+    if dataclasses.is_dataclass(annotation):
+        if not isinstance(value, dict):
+            raise UserError(f"recipe key '{key}' must be a table, got {type(value).__name__}")
+        return _build(annotation, value, key)
+    if origin is Literal:
+        allowed = typing.get_args(annotation)
+        if value not in allowed:
+            raise UserError(f"recipe key '{key}' must be one of {list(allowed)}, got {value!r}")
+        return value
+    if origin is tuple:
+        args = typing.get_args(annotation)
+        if not isinstance(value, (list, tuple)):
+            raise UserError(f"recipe key '{key}' must be an array, got {type(value).__name__}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(v, args[0], f"{key}[{i}]") for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise UserError(f"recipe key '{key}' must have {len(args)} elements, got {len(value)}")
+        return tuple(_coerce(v, a, f"{key}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
+    if origin in (typing.Union, types.UnionType):
+        for arg in typing.get_args(annotation):
+            try:
+                return _coerce(value, arg, key)
+            except UserError:
+                continue
+        raise UserError(f"recipe key '{key}' has an invalid value {value!r}")
+    if annotation is bool:
+        if not isinstance(value, bool):
+            raise UserError(f"recipe key '{key}' must be a boolean, got {value!r}")
+        return value
+    if annotation is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise UserError(f"recipe key '{key}' must be an integer, got {value!r}")
+        return value
+    if annotation is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise UserError(f"recipe key '{key}' must be a number, got {value!r}")
+        return float(value)
+    if annotation is str:
+        if not isinstance(value, str):
+            raise UserError(f"recipe key '{key}' must be a string, got {value!r}")
+        return value
+    raise TypeError(f"unsupported recipe annotation {annotation!r} for {key}")
+
+
+def _build(cls: type, table: dict[str, Any], prefix: str = "") -> Any:
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    for key in table:
+        if key not in names:
+            where = f"{prefix}.{key}" if prefix else key
+            raise UserError(f"unknown recipe key '{where}'")
+    kwargs = {}
+    for name, value in table.items():
+        kwargs[name] = _coerce(value, hints[name], f"{prefix}.{name}" if prefix else name)
+    return cls(**kwargs)
+
+
+def recipe_from_dict(table: dict[str, Any]) -> Recipe:
+    recipe = _build(Recipe, table)
+    validate(recipe)
+    return recipe
+
+
+def load_recipe(path: str | Path, variant: str | None = None) -> Recipe:
+    """Parse a recipe file (or a bare name such as ``smoke`` from ``recipes/``)."""
+    path = resolve_recipe_path(path)
+    try:
+        table = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise UserError(f"recipe {path} is not valid TOML: {exc}") from None
+    return recipe_from_dict(table).with_variant(variant)
+
+
+def resolve_recipe_path(path: str | Path) -> Path:
+    candidate = Path(path)
+    if candidate.is_file():
+        return candidate
+    if candidate.suffix == "" and "/" not in str(path):
+        bundled = Path(__file__).resolve().parents[2] / "recipes" / f"{path}.toml"
+        if bundled.is_file():
+            return bundled
+    raise UserError(f"recipe file not found: {path}")
+
+
+def validate(recipe: Recipe) -> None:
+    """Cross-field checks a type annotation cannot express."""
+    m = recipe.model
+    checks = [
+        (m.blocks > 0 and m.actions_per_block > 0, "model.blocks and model.actions_per_block must be positive"),
+        (m.action_dims <= m.action_width, "model.action_dims must not exceed model.action_width"),
+        ((m.history - 1) % m.vae.temporal_stride == 0,
+         "model.history must be 1 + a multiple of model.vae.temporal_stride"),
+        (m.frames_per_block % m.vae.temporal_stride == 0,
+         "model.frames_per_block must be a multiple of model.vae.temporal_stride"),
+        (recipe.sim.height % m.vae.spatial_stride == 0 and recipe.sim.width % m.vae.spatial_stride == 0,
+         "sim.height and sim.width must be multiples of model.vae.spatial_stride"),
+        (m.dit.dim % m.dit.heads == 0, "model.dit.dim must be divisible by model.dit.heads"),
+        (m.adapter.width % m.adapter.heads == 0, "model.adapter.width must be divisible by model.adapter.heads"),
+        (recipe.eval.execute_actions <= m.blocks * m.actions_per_block,
+         "eval.execute_actions must not exceed the predicted horizon"),
+        (len(recipe.grpo.chunk_weights) == m.blocks, "grpo.chunk_weights must have one weight per block"),
+        (0 < recipe.flow.cond_dropout < 1 or recipe.flow.cond_dropout == 0, "flow.cond_dropout must be in [0, 1)"),
+        (recipe.expert.action_spacing_m > 0, "expert.action_spacing_m must be positive"),
+        (recipe.data.tasks_per_shard > 0, "data.tasks_per_shard must be positive"),
+        (1 <= recipe.data.jpeg_quality <= 100, "data.jpeg_quality must be in [1, 100]"),
+        (all(0 <= t < recipe.flow.sample_steps for s in recipe.grpo.strata for t in s),
+         "grpo.strata must index transitions of the flow.sample_steps sampler"),
+    ]
+    for ok, message in checks:
+        if not ok:
+            raise UserError(f"recipe {recipe.name}: {message}")
