@@ -60,3 +60,20 @@ def integrate_actions(pose, actions) -> np.ndarray:
     out[:, :2] = local_to_world(pose, xy)
     out[:, 2] = wrap_angle(yaw)
     return out
+
+
+def local_increments(poses, index: int, horizon: int) -> np.ndarray:
+    """Actions (horizon, 3) of paper eq. physical_action along a pose sequence, anchored at `poses[index]`.
+
+    Increment j is (p_{j+1} - p_j) expressed in the one fixed frame of the anchor, with the
+    wrapped heading change; samples past the end repeat the last pose, so those actions are zero
+    motion (the policy learns to stop).
+    """
+    poses = np.asarray(poses, dtype=np.float64)
+    idx = np.minimum(np.arange(index, index + horizon + 1), len(poses) - 1)
+    window = poses[idx]
+    local = world_to_local(poses[index], window[:, :2])
+    out = np.empty((horizon, 3))
+    out[:, :2] = np.diff(local, axis=0)
+    out[:, 2] = wrap_angle(np.diff(window[:, 2]))
+    return out

@@ -1,0 +1,98 @@
+"""Driving a collection: folder checks, the shards this process owns, and finalising the metadata."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import pyarrow as pa
+
+from ..errors import UserError
+from ..io import atomic_write_json
+from ..recipe import Recipe
+from .format import info_for, manifest_for, prepare_output, read_parquet, shard_name
+from .reader import compute_stats
+from .shards import ShardJob, all_complete, clean, pending_jobs, run_jobs
+
+
+@dataclass(frozen=True)
+class ShardSelection:
+    """Which shards this process produces: every `num_shards`-th starting at `shard_index`."""
+
+    shard_index: int = 0
+    num_shards: int = 1
+
+    def __post_init__(self) -> None:
+        if self.num_shards < 1 or not (0 <= self.shard_index < self.num_shards):
+            raise UserError(
+                f"--shard-index must be in [0, --num-shards), got {self.shard_index} of {self.num_shards}"
+            )
+
+    def __call__(self, index: int) -> bool:
+        return index % self.num_shards == self.shard_index
+
+
+@dataclass(frozen=True)
+class CollectPlan:
+    folder: Path
+    manifest: dict[str, Any]
+    jobs: list[ShardJob]
+    already_finished: bool
+
+
+def plan_collection(
+    folder: Path, kind: str, recipe: Recipe, tasks: int, selection: ShardSelection, extra: dict | None = None
+) -> CollectPlan:
+    if tasks <= 0:
+        raise UserError(f"--tasks must be a positive number of tasks, got {tasks}")
+    manifest = manifest_for(
+        kind,
+        recipe,
+        tasks,
+        extra={
+            "action_scale": recipe.model.action_scale,
+            "horizon": recipe.model.blocks * recipe.model.actions_per_block,
+            **(extra or {}),
+        },
+    )
+    prepare_output(folder, manifest)
+    finished = (folder / "meta" / "info.json").exists()
+    if not finished:
+        clean(folder)
+    jobs = [] if finished else pending_jobs(folder, manifest["shards"], selection)
+    return CollectPlan(folder, manifest, jobs, finished)
+
+
+def execute(plan: CollectPlan, produce: Callable[[ShardJob], dict[str, pa.Table]], workers: int,
+            on_done: Callable[[ShardJob], None] = lambda job: None) -> None:
+    if workers < 1:
+        raise UserError(f"--workers must be at least 1, got {workers}")
+    run_jobs(produce, plan.folder, plan.jobs, workers, on_done)
+
+
+def finalize(plan: CollectPlan, image: dict[str, Any]) -> dict[str, Any] | None:
+    """Write meta/stats.json then meta/info.json once every shard exists; None while some are missing."""
+    folder, manifest = plan.folder, plan.manifest
+    ranges = manifest["shards"]
+    if plan.already_finished:
+        return None
+    if not all_complete(folder, ranges):
+        return None
+    shards, episodes, frames = [], 0, 0
+    for i, (a, b) in enumerate(ranges):
+        ep_path = folder / "episodes" / shard_name(i)
+        n_ep = read_parquet(ep_path, columns=["episode_index"]).num_rows
+        fr_path = folder / "frames" / shard_name(i)
+        n_fr = read_parquet(fr_path, columns=["episode_index"]).num_rows if fr_path.exists() else 0
+        size = sum(p.stat().st_size for p in (folder / t / shard_name(i) for t in ("episodes", "frames", "chunks")) if p.exists())
+        shards.append({"index": i, "tasks": [a, b], "episodes": n_ep, "frames": n_fr, "bytes": size})
+        episodes += n_ep
+        frames += n_fr
+    stats = compute_stats(folder, shards, manifest["horizon"], manifest["action_scale"])
+    atomic_write_json(folder / "meta" / "stats.json", stats)
+    info = info_for(manifest, {"episodes": episodes, "frames": frames}, image, shards)
+    info["action_scale"] = manifest["action_scale"]
+    info["horizon"] = manifest["horizon"]
+    atomic_write_json(folder / "meta" / "info.json", info)
+    return info

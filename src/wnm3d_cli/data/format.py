@@ -1,0 +1,155 @@
+"""The on-disk dataset format: layout, schema version, metadata and their validation.
+
+```
+DIR/meta/manifest.json   what is being built (kind, recipe, task count, shard ranges); written first
+DIR/meta/info.json       the finished dataset's summary; written last (a Makefile target)
+DIR/meta/stats.json      normalisation statistics (q01/q99 of the x4-scaled actions)
+DIR/episodes/shard-00000.parquet   one row per episode
+DIR/frames/shard-00000.parquet     one row per frame
+DIR/chunks/shard-00000.parquet     one row per policy-visited state (DAgger / Stage-III records)
+```
+Every shard covers a fixed range of task ids, so its bytes depend only on the recipe and that range.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from .. import __version__
+from ..errors import UserError
+from ..io import atomic_write_json
+from ..recipe import Recipe
+from ..sim.scene import BENCHMARK_VERSION
+
+SCHEMA_VERSION = 1
+KINDS = ("astar", "dagger")
+TABLES = ("episodes", "frames", "chunks")
+
+
+def data_recipe_view(recipe: Recipe) -> dict[str, Any]:
+    """The recipe fields that shape collected data; consumers compare these, not the whole recipe."""
+    data = asdict(recipe.data)
+    data.pop("tasks")  # the task count is a flag and is checked on its own
+    return {"sim": asdict(recipe.sim), "expert": asdict(recipe.expert), "data": data}
+
+
+def data_recipe_hash(recipe: Recipe) -> str:
+    import hashlib
+
+    canonical = json.dumps(data_recipe_view(recipe), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(canonical.encode()).hexdigest()[:16]
+
+
+def shard_name(index: int) -> str:
+    return f"shard-{index:05d}.parquet"
+
+
+def shard_ranges(tasks: int, tasks_per_shard: int) -> list[tuple[int, int]]:
+    return [(s, min(s + tasks_per_shard, tasks)) for s in range(0, tasks, tasks_per_shard)]
+
+
+def manifest_for(kind: str, recipe: Recipe, tasks: int, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    return {
+        "schema_version": SCHEMA_VERSION,
+        "kind": kind,
+        "benchmark": BENCHMARK_VERSION,
+        "recipe_name": recipe.name,
+        "data_recipe_hash": data_recipe_hash(recipe),
+        "data_recipe": data_recipe_view(recipe),
+        "tasks": tasks,
+        "tasks_per_shard": recipe.data.tasks_per_shard,
+        "shards": shard_ranges(tasks, recipe.data.tasks_per_shard),
+        **(extra or {}),
+    }
+
+
+def read_json(path: Path, what: str) -> dict[str, Any]:
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise UserError(f"{what} not found: {path}") from None
+    except json.JSONDecodeError as exc:
+        raise UserError(f"{what} {path} is not valid JSON ({exc.msg})") from None
+
+
+def check_manifest(existing: dict[str, Any], wanted: dict[str, Any], folder: Path) -> None:
+    """Refuse to mix a run into a folder that holds another kind, recipe or task count."""
+    if existing.get("schema_version") != SCHEMA_VERSION:
+        raise UserError(
+            f"{folder} holds schema version {existing.get('schema_version')}, this wnm3d writes {SCHEMA_VERSION}"
+        )
+    for key, label in (("kind", "kind"), ("data_recipe_hash", "data recipe"), ("tasks", "task count")):
+        if existing.get(key) != wanted.get(key):
+            if key == "data_recipe_hash":
+                diff = _first_difference(existing.get("data_recipe", {}), wanted["data_recipe"])
+                raise UserError(f"{folder} was collected under another recipe ({diff}); use another --out")
+            raise UserError(
+                f"{folder} holds a dataset with {label} {existing.get(key)!r}, asked for {wanted.get(key)!r}; use another --out"
+            )
+    for key in set(wanted) - {"kind", "data_recipe_hash", "tasks", "data_recipe", "recipe_name", "shards"}:
+        if existing.get(key) != wanted.get(key):
+            raise UserError(f"{folder} was collected with {key}={existing.get(key)!r}, asked {wanted.get(key)!r}")
+
+
+def _first_difference(a: Any, b: Any, prefix: str = "") -> str:
+    if isinstance(a, dict) and isinstance(b, dict):
+        for key in sorted(set(a) | set(b)):
+            if a.get(key) != b.get(key):
+                return _first_difference(a.get(key), b.get(key), f"{prefix}.{key}" if prefix else key)
+    return f"{prefix}: {a!r} there, {b!r} here"
+
+
+def write_manifest(folder: Path, manifest: dict[str, Any]) -> None:
+    atomic_write_json(folder / "meta" / "manifest.json", manifest)
+
+
+def prepare_output(folder: Path, manifest: dict[str, Any]) -> None:
+    """Create `folder` for `manifest`, or check that an existing folder is the same dataset."""
+    meta = folder / "meta" / "manifest.json"
+    if meta.exists():
+        check_manifest(read_json(meta, "dataset manifest"), manifest, folder)
+        return
+    if folder.exists() and any(folder.iterdir()):
+        raise UserError(f"{folder} is not empty and holds no wnm3d dataset; use another --out")
+    write_manifest(folder, manifest)
+
+
+def info_for(manifest: dict[str, Any], counts: dict[str, int], image: dict[str, Any], shards: list[dict]) -> dict:
+    return {
+        **{k: manifest[k] for k in ("schema_version", "kind", "benchmark", "recipe_name", "data_recipe_hash", "tasks")},
+        "codebase_version": __version__,
+        "counts": counts,
+        "image": image,
+        "shards": shards,
+        "data_recipe": manifest["data_recipe"],
+    }
+
+
+def read_parquet(path: Path, columns: list[str] | None = None) -> pa.Table:
+    """Read a shard, turning a missing, truncated or corrupt file into a one-line UserError."""
+    if not path.exists():
+        raise UserError(f"missing shard {path}")
+    try:
+        return pq.read_table(path, columns=columns, memory_map=True)
+    except (pa.ArrowInvalid, pa.ArrowIOError, OSError) as exc:
+        raise UserError(f"shard {path} is truncated or corrupt ({str(exc).splitlines()[0]})") from None
+
+
+def check_schema(table: pa.Table, expected: pa.Schema, path: Path) -> None:
+    version = (table.schema.metadata or {}).get(b"wnm3d_schema_version")
+    if version != str(SCHEMA_VERSION).encode():
+        found = version.decode() if version else "none"
+        raise UserError(f"shard {path} has schema version {found}, expected {SCHEMA_VERSION}")
+    missing = [f.name for f in expected if f.name not in table.schema.names]
+    if missing:
+        raise UserError(f"shard {path} lacks columns {missing}")
+
+
+def with_schema_metadata(schema: pa.Schema, kind: str) -> pa.Schema:
+    return schema.with_metadata({b"wnm3d_schema_version": str(SCHEMA_VERSION).encode(), b"wnm3d_kind": kind.encode()})

@@ -1,0 +1,107 @@
+"""Restartable, worker-independent shard production shared by every collecting command.
+
+A shard is produced by a pure function of (recipe, task range) and written table by table under
+temporary names; the `episodes` table is renamed into place last and marks the shard complete.
+A rerun removes temporaries, skips complete shards and redoes the rest, so a run killed at any
+moment and rerun gives the same bytes as an uninterrupted one, whatever `--workers` was.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterable
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from ..io import atomic_path, remove_stale_temporaries
+from .format import TABLES, shard_name
+
+COMMIT_TABLE = "episodes"
+
+
+@dataclass(frozen=True)
+class ShardJob:
+    index: int
+    start: int
+    stop: int
+
+
+def write_table(path: Path, table: pa.Table) -> None:
+    """Deterministic Parquet bytes: fixed compression, no wall-clock metadata, one row group per table."""
+    with atomic_path(path) as tmp:
+        pq.write_table(
+            table,
+            tmp,
+            compression="zstd",
+            compression_level=3,
+            use_dictionary=["scene_id", "map_hash", "instruction", "episode_id"],
+            write_statistics=True,
+            row_group_size=max(1, table.num_rows),
+            store_schema=True,
+        )
+
+
+def shard_complete(folder: Path, index: int) -> bool:
+    return (folder / COMMIT_TABLE / shard_name(index)).exists()
+
+
+def write_shard(folder: Path, index: int, tables: dict[str, pa.Table]) -> None:
+    for name in sorted(tables, key=lambda n: n == COMMIT_TABLE):
+        if name not in TABLES:
+            raise ValueError(f"unknown shard table {name!r}")
+        write_table(folder / name / shard_name(index), tables[name])
+
+
+def clean(folder: Path) -> None:
+    """Remove what a killed run left: temporaries, and tables of shards that never committed."""
+    for name in TABLES:
+        sub = folder / name
+        remove_stale_temporaries(sub)
+        if name == COMMIT_TABLE or not sub.is_dir():
+            continue
+        for path in sub.glob("shard-*.parquet"):
+            if not (folder / COMMIT_TABLE / path.name).exists():
+                path.unlink()
+
+
+def pending_jobs(folder: Path, ranges: list[tuple[int, int]], mine: Callable[[int], bool]) -> list[ShardJob]:
+    return [
+        ShardJob(i, a, b) for i, (a, b) in enumerate(ranges) if mine(i) and not shard_complete(folder, i)
+    ]
+
+
+def _run_job(produce: Callable[[ShardJob], dict[str, pa.Table]], folder: Path, job: ShardJob, threads: int) -> ShardJob:
+    if threads:
+        import numba
+
+        numba.set_num_threads(threads)
+    write_shard(folder, job.index, produce(job))
+    return job
+
+
+def run_jobs(
+    produce: Callable[[ShardJob], dict[str, pa.Table]],
+    folder: Path,
+    jobs: Iterable[ShardJob],
+    workers: int,
+    on_done: Callable[[ShardJob], None] = lambda job: None,
+) -> None:
+    """Produce and write `jobs`, in this process (workers <= 1) or a spawn-started process pool."""
+    jobs = list(jobs)
+    if workers <= 1 or len(jobs) <= 1:
+        for job in jobs:
+            on_done(_run_job(produce, folder, job, 0))
+        return
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx) as pool:
+        futures = [pool.submit(_run_job, produce, folder, job, 1) for job in jobs]
+        for future in as_completed(futures):
+            on_done(future.result())
+
+
+def all_complete(folder: Path, ranges: list[tuple[int, int]]) -> bool:
+    return all(shard_complete(folder, i) for i in range(len(ranges)))

@@ -1,0 +1,135 @@
+"""Checkpoints as LeRobot lays them out, written atomically; the newest complete one is resumed.
+
+```
+RUN/step-000500/  model.safetensors  config.json  recipe.toml  action_stats.json
+                  training_state/{optimizer.pt, state.json}
+RUN/final/        the same, written once training finishes (what the next make target reads)
+```
+A checkpoint folder is assembled under a temporary name and renamed into place, so its existence
+means it is complete; a run killed while saving leaves only a temporary that the next run removes.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors.torch import load_file, save_file
+
+from .. import __version__
+from ..errors import UserError
+from ..io import atomic_dir, canonical_json, remove_stale_temporaries
+from ..recipe import Recipe, recipe_from_dict
+
+STEP_DIR = re.compile(r"^step-(\d{6,})$")
+FINAL = "final"
+
+
+@dataclass(frozen=True)
+class Checkpoint:
+    path: Path
+    config: dict[str, Any]
+
+    @property
+    def step(self) -> int:
+        return int(self.config["step"])
+
+    @property
+    def variant(self) -> str:
+        return self.config["variant"]
+
+    def recipe(self) -> Recipe:
+        import tomllib
+
+        return recipe_from_dict(tomllib.loads((self.path / "recipe.toml").read_text()))
+
+    def action_stats(self) -> dict[str, Any]:
+        return json.loads((self.path / "action_stats.json").read_text())
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        return load_file(self.path / "model.safetensors")
+
+    def training_state(self) -> dict[str, Any]:
+        folder = self.path / "training_state"
+        state = json.loads((folder / "state.json").read_text())
+        state["optimizer"] = torch.load(folder / "optimizer.pt", map_location="cpu", weights_only=False)
+        return state
+
+
+def save_checkpoint(
+    path: Path,
+    *,
+    model_state: dict[str, torch.Tensor],
+    recipe: Recipe,
+    action_stats: dict[str, Any],
+    step: int,
+    config: dict[str, Any],
+    optimizer_state: dict[str, Any] | None = None,
+    training_state: dict[str, Any] | None = None,
+) -> Path:
+    """Write one complete checkpoint folder at `path` (replacing nothing: `path` must not exist)."""
+    if path.exists():
+        raise FileExistsError(path)
+    with atomic_dir(path) as tmp:
+        save_file({k: v.detach().contiguous().cpu() for k, v in model_state.items()}, tmp / "model.safetensors")
+        full_config = {
+            "step": step,
+            "variant": recipe.model.variant,
+            "recipe_name": recipe.name,
+            "recipe_hash": recipe.hash,
+            "codebase_version": __version__,
+            **config,
+        }
+        (tmp / "config.json").write_text(canonical_json(full_config))
+        (tmp / "recipe.toml").write_text(recipe.to_toml())
+        (tmp / "action_stats.json").write_text(canonical_json(action_stats))
+        if optimizer_state is not None or training_state is not None:
+            (tmp / "training_state").mkdir()
+            torch.save(optimizer_state or {}, tmp / "training_state" / "optimizer.pt")
+            (tmp / "training_state" / "state.json").write_text(canonical_json(training_state or {}))
+    return path
+
+
+def step_path(run: Path, step: int) -> Path:
+    return run / f"step-{step:06d}"
+
+
+def open_checkpoint(path: str | Path) -> Checkpoint:
+    path = Path(path)
+    if path.is_dir() and not (path / "config.json").exists() and (path / FINAL / "config.json").exists():
+        path = path / FINAL
+    config_path = path / "config.json"
+    if not config_path.exists():
+        raise UserError(f"no checkpoint at {path} (config.json missing)")
+    try:
+        config = json.loads(config_path.read_text())
+    except json.JSONDecodeError:
+        raise UserError(f"{config_path} is not valid JSON") from None
+    for name in ("model.safetensors", "recipe.toml", "action_stats.json"):
+        if not (path / name).exists():
+            raise UserError(f"checkpoint {path} is incomplete ({name} missing)")
+    return Checkpoint(path, config)
+
+
+def latest_checkpoint(run: Path) -> Checkpoint | None:
+    """The newest complete step checkpoint of a run folder, or None; stale temporaries are removed."""
+    if not run.is_dir():
+        return None
+    remove_stale_temporaries(run)
+    steps = sorted(
+        (int(m.group(1)), p) for p in run.iterdir() if (m := STEP_DIR.match(p.name)) and (p / "config.json").exists()
+    )
+    return open_checkpoint(steps[-1][1]) if steps else None
+
+
+def prune(run: Path, keep: int) -> None:
+    """Keep the `keep` newest step checkpoints (final/ is never touched)."""
+    import shutil
+
+    steps = sorted((int(m.group(1)), p) for p in run.iterdir() if (m := STEP_DIR.match(p.name)))
+    for _, p in steps[:-keep] if keep > 0 else []:
+        shutil.rmtree(p)

@@ -1,0 +1,68 @@
+"""Checkpoint folders: atomic, complete, newest-complete resumption, stale temporaries removed."""
+
+import torch
+import pytest
+
+from wnm3d_cli.errors import UserError
+from wnm3d_cli.recipe import load_recipe
+from wnm3d_cli.train.checkpoint import latest_checkpoint, open_checkpoint, prune, save_checkpoint, step_path
+
+RECIPE = load_recipe("smoke")
+STATS = {"q01": [0.0, -1.0, -0.5], "q99": [1.0, 1.0, 0.5], "scale": 4.0, "width": 32}
+
+
+def _save(run, step, value=1.0):
+    return save_checkpoint(
+        step_path(run, step),
+        model_state={"w": torch.full((2, 2), value)},
+        recipe=RECIPE,
+        action_stats=STATS,
+        step=step,
+        config={"stage": 1},
+        optimizer_state={"state": {}, "param_groups": [{"lr": 0.1}]},
+        training_state={"epoch": 2, "position": 5},
+    )
+
+
+def test_round_trip(tmp_path):
+    _save(tmp_path, 10, 3.0)
+    ckpt = open_checkpoint(step_path(tmp_path, 10))
+    assert ckpt.step == 10 and ckpt.variant == "3d" and ckpt.config["recipe_hash"] == RECIPE.hash
+    assert torch.equal(ckpt.state_dict()["w"], torch.full((2, 2), 3.0))
+    assert ckpt.recipe() == RECIPE and ckpt.action_stats() == STATS
+    state = ckpt.training_state()
+    assert state["epoch"] == 2 and state["optimizer"]["param_groups"][0]["lr"] == 0.1
+
+
+def test_newest_complete_checkpoint_wins_and_temporaries_go(tmp_path):
+    _save(tmp_path, 5)
+    _save(tmp_path, 20)
+    stale = tmp_path / ".tmp-step-000030.abc"
+    stale.mkdir()
+    (stale / "model.safetensors").write_bytes(b"half")
+    assert latest_checkpoint(tmp_path).step == 20
+    assert not stale.exists()
+    assert latest_checkpoint(tmp_path / "nothing") is None
+
+
+def test_existing_checkpoint_is_never_overwritten(tmp_path):
+    _save(tmp_path, 5, 1.0)
+    with pytest.raises(FileExistsError):
+        _save(tmp_path, 5, 2.0)
+    assert torch.equal(open_checkpoint(step_path(tmp_path, 5)).state_dict()["w"], torch.ones(2, 2))
+
+
+def test_incomplete_or_missing_checkpoint_is_a_user_error(tmp_path):
+    with pytest.raises(UserError, match="no checkpoint"):
+        open_checkpoint(tmp_path / "missing")
+    path = _save(tmp_path, 1)
+    (path / "action_stats.json").unlink()
+    with pytest.raises(UserError, match="incomplete"):
+        open_checkpoint(path)
+
+
+def test_prune_keeps_the_newest(tmp_path):
+    for s in (1, 2, 3, 4):
+        _save(tmp_path, s)
+    prune(tmp_path, keep=2)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["step-000003", "step-000004"]

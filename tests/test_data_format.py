@@ -1,0 +1,86 @@
+"""Dataset format guards: atomic shards, schema versions, foreign folders, truncated files."""
+
+import json
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from wnm3d_cli.data import schema
+from wnm3d_cli.data.format import check_schema, manifest_for, prepare_output, read_parquet, shard_ranges
+from wnm3d_cli.data.shards import clean, shard_complete, write_shard
+from wnm3d_cli.errors import UserError
+from wnm3d_cli.io import atomic_write_json
+from wnm3d_cli.recipe import load_recipe
+
+SMOKE = load_recipe("smoke")
+
+
+def _frames_table(n=3, kind="astar"):
+    return pa.Table.from_pydict(
+        {
+            "episode_index": [0] * n,
+            "frame_index": list(range(n)),
+            "pose": [[0.0, 0.0, 0.0]] * n,
+            "image": [b"x"] * n,
+            "depth": [b"y"] * n,
+        },
+        schema=schema.frames_schema(kind),
+    )
+
+
+def test_shard_ranges_cover_the_tasks_with_fixed_boundaries():
+    assert shard_ranges(40, 16) == [(0, 16), (16, 32), (32, 40)]
+    assert shard_ranges(48, 16)[:2] == shard_ranges(40, 16)[:2]
+
+
+def test_a_shard_commits_with_its_episodes_table(tmp_path):
+    write_shard(tmp_path, 0, {"frames": _frames_table()})
+    assert not shard_complete(tmp_path, 0)
+    clean(tmp_path)  # frames of a shard that never committed are removed
+    assert not (tmp_path / "frames" / "shard-00000.parquet").exists()
+    (tmp_path / "frames" / ".tmp-shard-00001.parquet.abc").write_bytes(b"partial")
+    clean(tmp_path)
+    assert list((tmp_path / "frames").iterdir()) == []
+
+
+def test_truncated_shard_is_a_one_line_error(tmp_path):
+    path = tmp_path / "frames.parquet"
+    pq.write_table(_frames_table(), path)
+    path.write_bytes(path.read_bytes()[:-20])
+    with pytest.raises(UserError, match="truncated or corrupt"):
+        read_parquet(path)
+    with pytest.raises(UserError, match="missing shard"):
+        read_parquet(tmp_path / "nope.parquet")
+
+
+def test_schema_version_mismatch_is_refused(tmp_path):
+    table = _frames_table()
+    table = table.replace_schema_metadata({b"wnm3d_schema_version": b"999"})
+    with pytest.raises(UserError, match="schema version 999"):
+        check_schema(table, schema.FRAMES, tmp_path / "x.parquet")
+    check_schema(_frames_table(), schema.FRAMES, tmp_path / "x.parquet")
+
+
+def test_output_folder_guards(tmp_path):
+    manifest = manifest_for("astar", SMOKE, 40)
+    prepare_output(tmp_path / "a", manifest)
+    prepare_output(tmp_path / "a", manifest)  # same dataset: resumable
+    with pytest.raises(UserError, match="task count"):
+        prepare_output(tmp_path / "a", manifest_for("astar", SMOKE, 41))
+    with pytest.raises(UserError, match="kind"):
+        prepare_output(tmp_path / "a", manifest_for("dagger", SMOKE, 40))
+    other = SMOKE.replace(sim=type(SMOKE.sim)(height=32, width=64))
+    with pytest.raises(UserError, match="another recipe .*sim.height"):
+        prepare_output(tmp_path / "a", manifest_for("astar", other, 40))
+    foreign = tmp_path / "b"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("mine")
+    with pytest.raises(UserError, match="holds no wnm3d dataset"):
+        prepare_output(foreign, manifest)
+    assert (foreign / "notes.txt").read_text() == "mine"
+    bad = json.loads((tmp_path / "a" / "meta" / "manifest.json").read_text())
+    bad["schema_version"] = 0
+    atomic_write_json(tmp_path / "a" / "meta" / "manifest.json", bad)
+    with pytest.raises(UserError, match="schema version 0"):
+        prepare_output(tmp_path / "a", manifest)

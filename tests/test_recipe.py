@@ -1,0 +1,72 @@
+"""Typed recipes: the bundled ones parse, unknown and ill-typed keys are named, the hash is stable."""
+
+import subprocess
+import sys
+
+import pytest
+
+from wnm3d_cli.errors import UserError
+from wnm3d_cli.recipe import Recipe, load_recipe, recipe_from_dict
+
+
+@pytest.mark.parametrize("name", ["smoke", "cpu", "paper"])
+def test_bundled_recipes_parse_and_round_trip(name, tmp_path):
+    recipe = load_recipe(name)
+    assert recipe.name == name
+    path = tmp_path / "resolved.toml"
+    path.write_text(recipe.to_toml())
+    again = load_recipe(path)
+    assert again == recipe and again.hash == recipe.hash
+
+
+def test_defaults_are_the_papers():
+    r = Recipe()
+    assert (r.model.history, r.model.blocks, r.model.actions_per_block, r.model.action_width) == (33, 4, 8, 32)
+    assert r.flow.shift == 5.0 and r.flow.sample_steps == 16 and r.eval.stop_translation_m == 0.15
+    assert r.sft.betas == (0.95, 0.999) and r.grpo.clip_visual == 5e-4 and r.grpo.eta_action == 0.20
+
+
+def test_unknown_key_is_named():
+    with pytest.raises(UserError, match=r"unknown recipe key 'model\.dit\.widht'"):
+        recipe_from_dict({"model": {"dit": {"widht": 3}}})
+    with pytest.raises(UserError, match="unknown recipe key 'colour'"):
+        recipe_from_dict({"colour": 1})
+
+
+@pytest.mark.parametrize(
+    "table, message",
+    [
+        ({"sim": {"height": "tall"}}, "'sim.height' must be an integer"),
+        ({"sim": {"hfov_deg": True}}, "'sim.hfov_deg' must be a number"),
+        ({"model": {"variant": "4d"}}, "'model.variant' must be one of"),
+        ({"model": {"adapter": {"lattice": [1, 2]}}}, "'model.adapter.lattice' must have 3 elements"),
+        ({"sim": 3}, "'sim' must be a table"),
+        ({"model": {"history": 32}}, "model.history must be 1 \\+ a multiple"),
+    ],
+)
+def test_ill_typed_values_are_named(table, message):
+    with pytest.raises(UserError, match=message):
+        recipe_from_dict(table)
+
+
+def test_hash_is_stable_across_processes_and_sensitive_to_values():
+    code = "from wnm3d_cli.recipe import load_recipe; print(load_recipe('smoke').hash)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
+    assert out == load_recipe("smoke").hash
+    changed = recipe_from_dict({"name": "smoke", "sft": {"lr": 0.5}})
+    assert changed.hash != recipe_from_dict({"name": "smoke"}).hash
+
+
+def test_variant_override_and_bad_variant():
+    assert load_recipe("paper", "2d").model.variant == "2d"
+    with pytest.raises(UserError, match="--variant"):
+        load_recipe("paper", "5d")
+
+
+def test_malformed_and_missing_files(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("name = [unclosed")
+    with pytest.raises(UserError, match="not valid TOML"):
+        load_recipe(bad)
+    with pytest.raises(UserError, match="recipe file not found"):
+        load_recipe(tmp_path / "nope.toml")
