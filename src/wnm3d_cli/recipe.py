@@ -45,6 +45,7 @@ class ExpertConfig:
     plan_dilation_px: int = 6  # plan with a margin beyond the execution dilation
     smoothing_passes: int = 3
     smoothing_window: int = 5
+    max_turn_deg: float = 45.0  # largest in-place rotation per action when the start faces away from the route
 
 
 @dataclass(frozen=True)
@@ -80,6 +81,13 @@ class VaeConfig:
     temporal_stride: int = 4
     spatial_stride: int = 16
     base_channels: int = 160
+    channel_mult: tuple[int, ...] = (1, 2, 4, 4)  # encoder widths base * mult; a stride-2 stage per entry but the last
+    res_blocks: int = 2  # residual blocks per encoder stage (decoder: one more)
+    decoder_base_channels: int = 256  # Wan2.2's decoder is wider than its encoder
+    kl_weight: float = 1e-4  # per-element KL term of the pretraining loss
+    ssim_weight: float = 0.2  # (1 - SSIM) term of the pretraining loss, beside L1
+    pretrain_frames: int = 9  # clip length for pretraining (1 + 4k); the model is fully convolutional in time
+    pretrain_crop: tuple[int, int] = (0, 0)  # random (height, width) crop for pretraining; (0, 0) = whole frame
     pretrain_steps: int = 0
     pretrain_batch: int = 8
     pretrain_lr: float = 1e-3
@@ -97,6 +105,11 @@ class GeometryConfig:
     heads: int = 16
     registers: int = 16
     levels: tuple[int, ...] = (4, 11, 17, 23)  # zero-based block outputs the adapter reads
+    head_width: int = 256  # DPT depth-head feature width (VGGT's)
+    camera_trunk: int = 4  # transformer blocks of the camera head over the K camera tokens
+    depth_grad_weight: float = 0.5  # log-depth gradient term beside the log-depth L1
+    pose_weight: float = 1.0  # pose loss weight beside the depth loss
+    pretrain_frames: int = 8  # views per pretraining sample (any K works at inference)
     pretrain_steps: int = 0
     pretrain_batch: int = 4
     pretrain_lr: float = 3e-4

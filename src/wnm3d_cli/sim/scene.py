@@ -134,7 +134,13 @@ class Scene:
         return hashlib.sha256(np.packbits(self.occupancy).tobytes() + str(self.shape).encode()).hexdigest()[:16]
 
     def dilated_occupancy(self, pixels: int) -> np.ndarray:
-        return _dilate(self.occupancy, pixels)
+        """The occupancy grown by a disk of `pixels` (cached on this scene; read-only)."""
+        cache = self.__dict__.setdefault("_dilated", {})
+        if pixels not in cache:
+            grown = _dilate(self.occupancy, pixels)
+            grown.setflags(write=False)
+            cache[pixels] = grown
+        return cache[pixels]
 
     def room_at(self, x: float, y: float) -> int:
         r, c = int(y // self.resolution), int(x // self.resolution)
@@ -161,9 +167,6 @@ class Scene:
         }
 
 
-_DILATE_CACHE: dict[tuple[int, int], np.ndarray] = {}
-
-
 def _disk(pixels: int) -> np.ndarray:
     yy, xx = np.mgrid[-pixels : pixels + 1, -pixels : pixels + 1]
     return (xx * xx + yy * yy) <= pixels * pixels
@@ -171,16 +174,8 @@ def _disk(pixels: int) -> np.ndarray:
 
 def _dilate(mask: np.ndarray, pixels: int) -> np.ndarray:
     if pixels <= 0:
-        return mask
-    key = (id(mask), pixels)
-    cached = _DILATE_CACHE.get(key)
-    if cached is None:
-        cached = ndimage.binary_dilation(mask, structure=_disk(pixels))
-        cached.setflags(write=False)
-        if len(_DILATE_CACHE) > 512:
-            _DILATE_CACHE.clear()
-        _DILATE_CACHE[key] = cached
-    return cached
+        return mask.copy()
+    return ndimage.binary_dilation(mask, structure=_disk(pixels))
 
 
 def scene_ids(split: str) -> list[str]:
@@ -380,14 +375,10 @@ def generate_scene(scene_id: str, seed: int) -> Scene:
 
 
 def _connected(occupancy: np.ndarray, points_rc: list[tuple[int, int]]) -> bool:
-    free = ~_dilate_nocache(occupancy, AGENT_DILATION_PX + 1)
+    free = ~_dilate(occupancy, AGENT_DILATION_PX + 1)
     labels, _ = ndimage.label(free)
     ids = {int(labels[r, c]) for r, c in points_rc}
     return len(ids) == 1 and 0 not in ids
-
-
-def _dilate_nocache(mask: np.ndarray, pixels: int) -> np.ndarray:
-    return ndimage.binary_dilation(mask, structure=_disk(pixels))
 
 
 def _place_furniture(rng, rooms, doors, occupancy, height_map, landmark_map) -> list[Landmark]:
