@@ -76,7 +76,7 @@ def image_info(recipe: Recipe) -> dict:
         "height": recipe.sim.height,
         "width": recipe.sim.width,
         "hfov_deg": recipe.sim.hfov_deg,
-        "depth": "png16-mm",
+        "depth": "uint16-le-mm",
     }
 
 

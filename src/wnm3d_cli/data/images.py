@@ -1,4 +1,9 @@
-"""Frame codecs: RGB as JPEG or PNG bytes, depth as 16-bit PNG in millimetres (lossless to 1 mm)."""
+"""Frame codecs: RGB as JPEG or PNG bytes; depth as raw little-endian uint16 millimetres.
+
+Depth is stored raw (H*W*2 bytes, compressed by the shard's zstd) rather than as PNG: encoding a
+16-bit PNG costs more than rendering the frame, and the raw layout is trivial to read anywhere
+(``numpy.frombuffer(b, "<u2").reshape(H, W) / 1000``).
+"""
 
 from __future__ import annotations
 
@@ -33,14 +38,11 @@ def decode_rgb(data: bytes) -> np.ndarray:
 
 def encode_depth(depth_m: np.ndarray) -> bytes:
     scaled = np.clip(np.round(np.nan_to_num(depth_m, nan=0.0, posinf=DEPTH_MAX_M) * DEPTH_SCALE), 0, 65535)
-    ok, buf = cv2.imencode(".png", scaled.astype(np.uint16), [cv2.IMWRITE_PNG_COMPRESSION, 3])
-    if not ok:
-        raise RuntimeError("could not encode a depth frame")
-    return buf.tobytes()
+    return scaled.astype("<u2").tobytes()
 
 
-def decode_depth(data: bytes) -> np.ndarray:
-    raw = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
-    if raw is None or raw.dtype != np.uint16:
-        raise UserError("a stored depth frame is not a 16-bit PNG")
-    return raw.astype(np.float32) / DEPTH_SCALE
+def decode_depth(data: bytes, shape: tuple[int, int]) -> np.ndarray:
+    raw = np.frombuffer(data, dtype="<u2")
+    if raw.size != shape[0] * shape[1]:
+        raise UserError(f"a stored depth frame holds {raw.size} values, expected {shape[0]}x{shape[1]}")
+    return raw.reshape(shape).astype(np.float32) / DEPTH_SCALE

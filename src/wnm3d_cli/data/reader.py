@@ -138,7 +138,8 @@ class DatasetReader:
     def depth(self, episode_index: int, frame_indices) -> np.ndarray:
         table, first, _ = self._frame_rows(episode_index)
         column = table.column("depth")
-        return np.stack([decode_depth(column[first + int(j)].as_py()) for j in frame_indices])
+        shape = (self.info["image"]["height"], self.info["image"]["width"])
+        return np.stack([decode_depth(column[first + int(j)].as_py(), shape) for j in frame_indices])
 
     def normalizer(self, scale: float, width: int) -> ActionNormalizer:
         action = self.stats.get("action")

@@ -31,7 +31,7 @@ FRAMES = pa.schema(
         pa.field("frame_index", pa.int32(), nullable=False),
         pa.field("pose", POSE, nullable=False),  # world camera pose (x, y, yaw) of this frame
         pa.field("image", pa.binary(), nullable=False),  # encoded RGB (meta/info.json: image.format)
-        pa.field("depth", pa.binary(), nullable=False),  # 16-bit PNG, millimetres along the optical axis
+        pa.field("depth", pa.binary(), nullable=False),  # raw little-endian uint16 millimetres along the optical axis, H x W
     ]
 )
 

@@ -50,7 +50,7 @@ def contact_sheet(reader: DatasetReader, count: int = 12, seed: int = 0, columns
     picks = rng.choice(len(ids), size=min(count, len(ids)), replace=False) if ids else []
     h, w = reader.info["image"]["height"], reader.info["image"]["width"]
     scale = max(1, 256 // w)
-    tile_w, text_h = w * scale, 64
+    tile_w, text_h = w * scale, 96
     rows = (len(picks) + columns - 1) // columns
     sheet = Image.new("RGB", (columns * tile_w, max(rows, 1) * (h * scale + text_h)), (255, 255, 255))
     draw = ImageDraw.Draw(sheet)
@@ -63,6 +63,6 @@ def contact_sheet(reader: DatasetReader, count: int = 12, seed: int = 0, columns
         x, y = (n % columns) * tile_w, (n // columns) * (h * scale + text_h)
         sheet.paste(img, (x, y))
         caption = f"ep {episode} t={frame}: " + reader.episode(episode)["instruction"]
-        lines = textwrap.wrap(caption, width=max(20, tile_w // 6))[:5]
+        lines = textwrap.wrap(caption, width=max(20, tile_w // 6))[:8]
         draw.multiline_text((x + 3, y + h * scale + 2), "\n".join(lines), fill=(0, 0, 0), font=font)
     return np.asarray(sheet)

@@ -374,11 +374,22 @@ def generate_scene(scene_id: str, seed: int) -> Scene:
     )
 
 
-def _connected(occupancy: np.ndarray, points_rc: list[tuple[int, int]]) -> bool:
-    free = ~_dilate(occupancy, AGENT_DILATION_PX + 1)
-    labels, _ = ndimage.label(free)
+CLEARANCE_PX = AGENT_DILATION_PX + 1  # furniture must leave every room reachable with this margin
+
+
+def _connected(dilated: np.ndarray, points_rc: list[tuple[int, int]]) -> bool:
+    labels, _ = ndimage.label(~dilated)
     ids = {int(labels[r, c]) for r, c in points_rc}
     return len(ids) == 1 and 0 not in ids
+
+
+def _dilate_box(shape: tuple[int, int], r0: int, r1: int, c0: int, c1: int, pixels: int):
+    """The dilation of one box, computed in a window around it (equal to dilating the full map)."""
+    wr0, wr1 = max(r0 - pixels, 0), min(r1 + pixels, shape[0])
+    wc0, wc1 = max(c0 - pixels, 0), min(c1 + pixels, shape[1])
+    local = np.zeros((wr1 - wr0, wc1 - wc0), dtype=bool)
+    local[r0 - wr0 : r1 - wr0, c0 - wc0 : c1 - wc0] = True
+    return (slice(wr0, wr1), slice(wc0, wc1)), _dilate(local, pixels)
 
 
 def _place_furniture(rng, rooms, doors, occupancy, height_map, landmark_map) -> list[Landmark]:
@@ -390,6 +401,8 @@ def _place_furniture(rng, rooms, doors, occupancy, height_map, landmark_map) -> 
         anchors.append((int(d.centre[1] / res), int(d.centre[0] / res)))
     landmarks: list[Landmark] = []
     used_names: set[str] = set()
+    dilated = _dilate(occupancy, CLEARANCE_PX)
+    free_points = [_free_point(occupancy, rm) for rm in rooms]
     for room in rooms:
         x0, y0, x1, y1 = room.bounds
         fits = [c for c in categories if room.kind in FURNITURE[c][3]]
@@ -425,8 +438,15 @@ def _place_furniture(rng, rooms, doors, occupancy, height_map, landmark_map) -> 
                 continue
             trial = occupancy.copy()
             trial[r0:r1, c0:c1] = True
-            if not _connected(trial, anchors + [_free_point(trial, rm) for rm in rooms]):
+            window, grown = _dilate_box(occupancy.shape, r0, r1, c0, c1, CLEARANCE_PX)
+            trial_dilated = dilated.copy()
+            trial_dilated[window] |= grown
+            trial_points = [
+                _free_point(trial, rm) if _overlaps(rm, r0, r1, c0, c1) else p for rm, p in zip(rooms, free_points)
+            ]
+            if not _connected(trial_dilated, anchors + trial_points):
                 continue
+            dilated, free_points = trial_dilated, trial_points
             occupancy[r0:r1, c0:c1] = True
             height_map[r0:r1, c0:c1] = h
             index = len(landmarks)
@@ -438,11 +458,20 @@ def _place_furniture(rng, rooms, doors, occupancy, height_map, landmark_map) -> 
     return landmarks
 
 
-def _free_point(occupancy: np.ndarray, room: Room) -> tuple[int, int]:
-    """The free cell of `room` farthest from obstacles (a stand-in for its centre)."""
+def _room_window(room: Room) -> tuple[int, int, int, int]:
     res = RESOLUTION_M
     x0, y0, x1, y1 = room.bounds
-    r0, r1, c0, c1 = int(y0 / res), int(y1 / res), int(x0 / res), int(x1 / res)
+    return int(y0 / res), int(y1 / res), int(x0 / res), int(x1 / res)
+
+
+def _overlaps(room: Room, r0: int, r1: int, c0: int, c1: int) -> bool:
+    wr0, wr1, wc0, wc1 = _room_window(room)
+    return r0 < wr1 and wr0 < r1 and c0 < wc1 and wc0 < c1
+
+
+def _free_point(occupancy: np.ndarray, room: Room) -> tuple[int, int]:
+    """The free cell of `room` farthest from obstacles (a stand-in for its centre)."""
+    r0, r1, c0, c1 = _room_window(room)
     dist = ndimage.distance_transform_edt(~occupancy[r0:r1, c0:c1])
     r, c = np.unravel_index(int(np.argmax(dist)), dist.shape)
     return (r0 + int(r), c0 + int(c))
