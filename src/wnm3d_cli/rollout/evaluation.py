@@ -1,0 +1,215 @@
+"""Evaluating an agent on an official split into a results folder that resumes and merges exactly.
+
+The folder holds ``run.json`` (what was evaluated: agent, split and its checksum, seed, recipe
+hash), ``episodes.jsonl`` (one line per finished episode, appended under a file lock so several
+shards can share the folder) and, once every requested episode is logged, ``metrics.json``.
+Metrics are always computed from the logged lines sorted by episode id, never from in-memory
+state, so a fresh run, a resumed run and any sharding give byte-identical ``metrics.json``.
+A folder that belongs to another configuration is refused rather than mixed.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import hashlib
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+from ..errors import UserError
+from ..io import atomic_write_json, remove_stale_temporaries
+from ..recipe import Recipe
+from ..sim.episodes import SPLITS, Episode, official_split, split_checksum
+from ..sim.scene import BENCHMARK_VERSION, load_scene
+from .harness import EpisodeLog, episode_rng, run_episode
+
+RUN_FILE = "run.json"
+EPISODES_FILE = "episodes.jsonl"
+METRICS_FILE = "metrics.json"
+
+
+@dataclass(frozen=True)
+class EvalPlan:
+    """A validated evaluation request: nothing is written before all of it is known to be sound."""
+
+    out: Path
+    agent: str
+    split: str
+    seed: int
+    recipe: Recipe
+    episodes: tuple[Episode, ...]  # the requested prefix of the split
+    shard_index: int = 0
+    num_shards: int = 1
+
+    @property
+    def key(self) -> dict[str, Any]:
+        return {
+            "benchmark": BENCHMARK_VERSION,
+            "agent": self.agent,
+            "split": self.split,
+            "split_checksum": split_checksum(self.split),
+            "seed": self.seed,
+            "recipe": self.recipe.name,
+            "recipe_hash": self.recipe.hash,
+        }
+
+    @property
+    def run_id(self) -> str:
+        return hashlib.sha256(json.dumps(self.key, sort_keys=True).encode()).hexdigest()[:16]
+
+    def mine(self) -> list[Episode]:
+        """This shard's episodes: a stride over the split prefix."""
+        return [ep for i, ep in enumerate(self.episodes) if i % self.num_shards == self.shard_index]
+
+
+@dataclass(frozen=True)
+class EvalResult:
+    logged: int  # requested episodes present in the log
+    requested: int
+    ran: int  # episodes this call evaluated
+    metrics: dict[str, Any] | None  # None until every requested episode is logged
+
+
+def plan_evaluation(out: str | Path, agent: str, split: str, seed: int, recipe: Recipe,
+                    episodes: int | None = None, shard_index: int = 0, num_shards: int = 1) -> EvalPlan:
+    """Check a request and the output folder; raises UserError (writing nothing) when either is bad."""
+    from .agents import AGENTS
+
+    if split not in SPLITS:
+        raise UserError(f"unknown split {split!r}; expected one of {', '.join(SPLITS)}")
+    if agent not in AGENTS:
+        raise UserError(f"unknown agent {agent!r}; expected one of {', '.join(AGENTS)}")
+    available = official_split(split)
+    if episodes is None:
+        episodes = recipe.eval.seen_episodes if split == "seen" else recipe.eval.unseen_episodes
+    if episodes < 1:
+        raise UserError(f"--episodes must be at least 1, got {episodes}")
+    if episodes > len(available):
+        raise UserError(f"--episodes {episodes} exceeds the {len(available)} episodes of the {split} split")
+    if num_shards < 1:
+        raise UserError(f"--num-shards must be at least 1, got {num_shards}")
+    if not 0 <= shard_index < num_shards:
+        raise UserError(f"--shard-index must be in [0, {num_shards}), got {shard_index}")
+    plan = EvalPlan(Path(out), agent, split, seed, recipe, tuple(available[:episodes]), shard_index, num_shards)
+    _check_folder(plan)
+    return plan
+
+
+def _check_folder(plan: EvalPlan) -> None:
+    out = plan.out
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} exists and is not a folder")
+    run_file = out / RUN_FILE
+    if run_file.exists():
+        try:
+            stored = json.loads(run_file.read_text())
+        except (OSError, json.JSONDecodeError):
+            raise UserError(f"--out {out}: {RUN_FILE} is unreadable; use an empty folder") from None
+        if stored != plan.key:
+            diff = ", ".join(
+                f"{k} {stored.get(k)!r}, not {plan.key[k]!r}" for k in plan.key if stored.get(k) != plan.key[k]
+            )
+            raise UserError(f"--out {out} holds results of another evaluation ({diff}); use another folder")
+    elif (out / EPISODES_FILE).exists() or (out / METRICS_FILE).exists():
+        raise UserError(f"--out {out} holds results without {RUN_FILE}; use another folder")
+
+
+@contextlib.contextmanager
+def _locked(path: Path) -> Iterator[Any]:
+    with open(path, "a+b") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield fh
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def _read_rows(fh, run_id: str, path: Path) -> dict[str, dict[str, Any]]:
+    """Logged rows by episode id; a torn last line (a killed writer) is cut off so it gets redone.
+
+    Lines are written whole and fsynced under the lock, so only the last line can be partial;
+    a complete line that does not parse is damage from elsewhere and is reported, not guessed at.
+    """
+    fh.seek(0)
+    data = fh.read()
+    end = data.rfind(b"\n") + 1
+    if end < len(data):
+        fh.truncate(end)
+    rows: dict[str, dict[str, Any]] = {}
+    for number, line in enumerate(data[:end].split(b"\n")[:-1], start=1):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            raise UserError(f"{path} line {number} is corrupt; remove the line or use another folder") from None
+        if not isinstance(row, dict) or row.get("run") != run_id:
+            raise UserError(f"{path} line {number} belongs to another evaluation; use another folder")
+        rows[row["episode_id"]] = row
+    return rows
+
+
+def read_log(out: str | Path, run_id: str) -> dict[str, dict[str, Any]]:
+    path = Path(out) / EPISODES_FILE
+    if not path.exists():
+        return {}
+    with _locked(path) as fh:
+        return _read_rows(fh, run_id, path)
+
+
+def _append(path: Path, row: dict[str, Any]) -> None:
+    line = (json.dumps(row, sort_keys=True, separators=(",", ":")) + "\n").encode()
+    with _locked(path) as fh:
+        fh.seek(0, os.SEEK_END)
+        fh.write(line)
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+def aggregate_rows(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """metrics.json content from logged rows (order-free: sorted by episode id first)."""
+    from .. import metrics
+
+    ordered = sorted(rows, key=lambda r: r["episode_id"])
+    return metrics.aggregate(ordered)
+
+
+def evaluate(plan: EvalPlan, on_episode: Callable[[EpisodeLog, int, int], None] | None = None) -> EvalResult:
+    """Run this shard's missing episodes, then write metrics.json if the whole request is logged."""
+    from .agents import build_agent
+
+    plan.out.mkdir(parents=True, exist_ok=True)
+    if plan.num_shards == 1:  # with several shards a temporary may be another worker's, in flight
+        remove_stale_temporaries(plan.out)
+    run_file = plan.out / RUN_FILE
+    if not run_file.exists():
+        atomic_write_json(run_file, plan.key)
+    stale = plan.out / METRICS_FILE
+    if stale.exists():  # a summary of a different episode count must not outlive this request
+        try:
+            if json.loads(stale.read_text()).get("episodes") != len(plan.episodes):
+                stale.unlink()
+        except (OSError, json.JSONDecodeError):
+            stale.unlink(missing_ok=True)
+    log_path = plan.out / EPISODES_FILE
+    done = read_log(plan.out, plan.run_id)
+    todo = [ep for ep in plan.mine() if ep.episode_id not in done]
+    agent = build_agent(plan.agent, plan.recipe)
+    wanted = {ep.episode_id for ep in plan.episodes}
+    finished = sum(1 for ep in plan.mine() if ep.episode_id in done)
+    total = len(plan.mine())
+    for ep in todo:
+        log = run_episode(load_scene(ep.scene_id), ep, agent, plan.recipe, episode_rng(plan.seed, ep.episode_id))
+        _append(log_path, {"run": plan.run_id, **log.to_row()})
+        finished += 1
+        if on_episode is not None:
+            on_episode(log, finished, total)
+    rows = [r for k, r in read_log(plan.out, plan.run_id).items() if k in wanted]
+    metrics = None
+    if len(rows) == len(wanted):
+        metrics = aggregate_rows(rows)
+        atomic_write_json(plan.out / METRICS_FILE, metrics)
+    return EvalResult(logged=len(rows), requested=len(wanted), ran=len(todo), metrics=metrics)
