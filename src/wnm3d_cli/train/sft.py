@@ -1,0 +1,273 @@
+"""Stage I / II supervised world-action training (paper Appendix A.4), resumable to the bit.
+
+The data order of every epoch is a permutation drawn from (seed, epoch) and each sample's flow
+noise from (seed, step, sample), so the step alone says what comes next: resuming from the newest
+complete checkpoint replays exactly the batches an uninterrupted run would have seen.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+from torch.utils.data import ConcatDataset, default_collate
+
+from ..errors import UserError
+from ..recipe import Recipe
+from ..data.loader import SampleSpec, TrajectorySamples
+from ..data.normalize import ActionNormalizer
+from ..data.reader import DatasetReader
+from ..models.world_model import WorldActionModel, build_model
+from .checkpoint import FINAL, latest_checkpoint, open_checkpoint, prune, save_checkpoint, step_path
+from .distributed import Distributed
+from .objective import world_action_objective
+
+
+class TrainingDiverged(UserError):
+    """A non-finite loss: training stops and the last good checkpoint stays as it was."""
+
+
+@dataclass
+class SftSettings:
+    data: list[Path]
+    out: Path
+    init: Path | None = None
+    vae: Path | None = None
+    geometry: Path | None = None
+    epochs: int | None = None  # default: stage1_epochs, or stage2_epochs with --init
+    max_steps: int | None = None  # stop early (tests, interruption drills); the schedule is unchanged
+    keep_checkpoints: int = 2
+    extra: dict = field(default_factory=dict)
+
+
+def model_view(recipe: Recipe) -> dict:
+    """What a checkpoint's weights depend on: another value here means another model."""
+    return {"model": asdict(recipe.model), "sim": asdict(recipe.sim)}
+
+
+def check_compatible(ckpt_recipe: Recipe, recipe: Recipe, what: str) -> None:
+    if ckpt_recipe.model.variant != recipe.model.variant:
+        raise UserError(f"{what} is a WNM-{ckpt_recipe.model.variant.upper()} checkpoint, "
+                        f"this run is WNM-{recipe.model.variant.upper()} (--variant)")
+    if model_view(ckpt_recipe) != model_view(recipe):
+        from ..data.format import _first_difference
+
+        diff = _first_difference(model_view(ckpt_recipe), model_view(recipe))
+        raise UserError(f"{what} was trained under another recipe ({diff})")
+
+
+def load_frozen_encoder(model: WorldActionModel, path: Path, module: str) -> None:
+    ckpt = open_checkpoint(path)
+    if ckpt.config.get("module") != module:
+        raise UserError(f"{path} is not a pretrained {module} checkpoint (it holds {ckpt.config.get('module')!r})")
+    target = getattr(model, "vae" if module == "vae" else "geometry_encoder")
+    state = ckpt.state_dict()
+    try:
+        target.load_state_dict(state)
+    except RuntimeError as exc:
+        raise UserError(f"{path} does not fit this recipe's {module} ({str(exc).splitlines()[0]})") from None
+
+
+def cosine_lambda(total: int, warmup_ratio: float) -> Callable[[int], float]:
+    warmup = max(1, int(round(total * warmup_ratio)))
+
+    def f(step: int) -> float:
+        if step < warmup:
+            return (step + 1) / warmup
+        progress = (step - warmup) / max(1, total - warmup)
+        return 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
+
+    return f
+
+
+def epoch_order(seed: int, epoch: int, n: int) -> np.ndarray:
+    return np.random.default_rng([seed, 1_000 + epoch]).permutation(n)
+
+
+def _normalizer_matches(a: ActionNormalizer, b: ActionNormalizer) -> bool:
+    return np.allclose(a.q01, b.q01, rtol=0, atol=1e-9) and np.allclose(a.q99, b.q99, rtol=0, atol=1e-9)
+
+
+class SftTrainer:
+    def __init__(self, recipe: Recipe, settings: SftSettings, dist: Distributed | None = None):
+        self.recipe, self.s = recipe, settings
+        self.dist = dist or Distributed.single()
+        m, sft = recipe.model, recipe.sft
+        if not settings.data:
+            raise UserError("sft needs at least one --data folder")
+        self.readers = [DatasetReader(d, recipe, kinds=("astar", "dagger")) for d in settings.data]
+        self.init = open_checkpoint(settings.init) if settings.init is not None else None
+        if self.init is not None:
+            check_compatible(self.init.recipe(), recipe, f"--init {settings.init}")
+            self.normalizer = ActionNormalizer.from_dict(self.init.action_stats())
+        else:
+            self.normalizer = self.readers[0].normalizer(m.action_scale, m.action_width)
+        for reader in self.readers:
+            if not _normalizer_matches(reader.normalizer(m.action_scale, m.action_width), self.normalizer):
+                raise UserError(f"{reader.folder} has other action statistics than "
+                                f"{'the --init checkpoint' if self.init else settings.data[0]}; train it from its own lineage")
+        horizon = m.blocks * m.actions_per_block
+        spec = SampleSpec(m.history, horizon, self.normalizer)
+        self.datasets = [self._dataset(r, spec) for r in self.readers]
+        self.dataset = ConcatDataset(self.datasets)
+        self.epochs = settings.epochs or (sft.stage2_epochs if self.init else sft.stage1_epochs)
+        self.batch = sft.batch_size
+        if self.batch % self.dist.world_size:
+            raise UserError(f"sft.batch_size {self.batch} is not divisible by the {self.dist.world_size} processes")
+        self.steps_per_epoch = max(1, len(self.dataset) // self.batch)
+        self.total_steps = self.epochs * self.steps_per_epoch
+        self.run_config = {
+            "stage": 2 if self.init else 1,
+            "data": [str(Path(d).resolve()) for d in settings.data],
+            "data_hashes": [r.info["data_recipe_hash"] for r in self.readers],
+            "init": str(Path(settings.init).resolve()) if settings.init else None,
+            "epochs": self.epochs,
+            "total_steps": self.total_steps,
+            "batch_size": self.batch,
+        }
+
+    def _dataset(self, reader: DatasetReader, spec: SampleSpec):
+        if reader.kind == "astar":
+            return TrajectorySamples(reader, spec, seed=self.recipe.sft.seed)
+        from ..data.dagger import ChunkSamples
+
+        return ChunkSamples(reader, spec, seed=self.recipe.sft.seed)
+
+    # ---- model and optimiser ----------------------------------------------------------------
+
+    def build(self) -> None:
+        recipe = self.recipe
+        self.model = build_model(recipe, seed=recipe.sft.seed)
+        if self.init is not None:
+            self.model.load_state_dict(self.init.state_dict())
+        else:
+            self._load_frozen()
+        self.model.train()
+        sft = recipe.sft
+        self.optimizer = torch.optim.AdamW(self.model.trainable_parameters(), lr=sft.lr, betas=sft.betas,
+                                           eps=sft.eps, weight_decay=sft.weight_decay)
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, cosine_lambda(self.total_steps, sft.warmup_ratio))
+
+    def _load_frozen(self) -> None:
+        m = self.recipe.model
+        if m.vae.kind == "embedded":
+            if self.s.vae is None:
+                raise UserError("the embedded VAE must be pretrained first: pass --vae (from `wnm3d pretrain-vae`)")
+            load_frozen_encoder(self.model, self.s.vae, "vae")
+        if m.variant == "3d" and m.geometry.kind == "embedded":
+            if self.s.geometry is None:
+                raise UserError("the embedded geometry encoder must be pretrained first: pass --geometry "
+                                "(from `wnm3d pretrain-geo`)")
+            load_frozen_encoder(self.model, self.s.geometry, "geometry")
+
+    # ---- the loop ---------------------------------------------------------------------------
+
+    def _check_run_folder(self) -> int:
+        """Resume from the newest complete checkpoint of this same run; refuse a folder of another run."""
+        out = self.s.out
+        if (out / FINAL / "config.json").exists():
+            final = open_checkpoint(out / FINAL)
+            self._check_same_run(final.config, out)
+            return -1
+        latest = latest_checkpoint(out)
+        if latest is None:
+            if out.exists() and any(p for p in out.iterdir() if p.name != "metrics.jsonl"):
+                raise UserError(f"{out} is not empty and holds no checkpoint of this run; use another --out")
+            return 0
+        self._check_same_run(latest.config, out)
+        self.model.load_state_dict(latest.state_dict())
+        state = latest.training_state()
+        self.optimizer.load_state_dict(state["optimizer"]["optimizer"])
+        self.scheduler.load_state_dict(state["optimizer"]["scheduler"])
+        return latest.step
+
+    def _check_same_run(self, config: dict, out: Path) -> None:
+        mine = {"recipe_hash": self.recipe.hash, **self.run_config}
+        for key, value in mine.items():
+            if config.get(key) != value:
+                raise UserError(f"{out} holds another run ({key} is {config.get(key)!r} there, {value!r} here); "
+                                f"use another --out")
+
+    def _save(self, path: Path, step: int) -> None:
+        save_checkpoint(
+            path,
+            model_state=self.model.state_dict(),
+            recipe=self.recipe,
+            action_stats=self.normalizer.to_dict(),
+            step=step,
+            config=self.run_config,
+            optimizer_state={"optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict()},
+            training_state={"step": step, "epoch": step // self.steps_per_epoch},
+        )
+
+    def _batch(self, step: int) -> tuple[dict, list[int]]:
+        epoch, position = divmod(step, self.steps_per_epoch)
+        order = epoch_order(self.recipe.sft.seed, epoch, len(self.dataset))
+        ids = order[position * self.batch : (position + 1) * self.batch].tolist()
+        mine = ids[self.dist.rank :: self.dist.world_size]
+        for ds in self.datasets:
+            ds.set_epoch(epoch)
+        return default_collate([self.dataset[i] for i in mine]), mine
+
+    def run(self, on_step: Callable[[dict], None] = lambda rec: None) -> Path:
+        self.build()
+        start = self._check_run_folder()
+        out = self.s.out
+        if start < 0:
+            return out / FINAL
+        log = out / "metrics.jsonl"
+        if self.dist.is_main:
+            out.mkdir(parents=True, exist_ok=True)
+            _truncate_log(log, start)
+        every = self.recipe.sft.checkpoint_every
+        stop = self.total_steps if self.s.max_steps is None else min(self.total_steps, self.s.max_steps)
+        params = self.model.trainable_parameters()
+        for step in range(start, stop):
+            tic = time.perf_counter()
+            batch, ids = self._batch(step)
+            loss, terms = world_action_objective(self.model, batch, seed=self.recipe.sft.seed, step=step, sample_ids=ids)
+            if not torch.isfinite(loss):
+                raise TrainingDiverged(f"non-finite loss {float(loss)} at step {step}; the last good checkpoint "
+                                       f"in {out} is intact")
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            self.dist.sync_gradients(params)
+            grad_norm = torch.nn.utils.clip_grad_norm_(params, self.recipe.sft.grad_clip)
+            lr = self.scheduler.get_last_lr()[0]
+            self.optimizer.step()
+            self.scheduler.step()
+            record = {"step": step + 1, "epoch": step // self.steps_per_epoch, "loss": self.dist.mean(float(loss)),
+                      **{k: self.dist.mean(v) for k, v in terms.items()}, "lr": lr, "grad_norm": float(grad_norm),
+                      "samples_per_s": self.batch / max(time.perf_counter() - tic, 1e-9)}
+            if self.dist.is_main:
+                with open(log, "a") as fh:
+                    fh.write(json.dumps(record, sort_keys=True) + "\n")
+                if (step + 1) % every == 0 and step + 1 < self.total_steps:
+                    self._save(step_path(out, step + 1), step + 1)
+                    prune(out, self.s.keep_checkpoints)
+            self.dist.barrier()
+            on_step(record)
+        if stop == self.total_steps and self.dist.is_main:
+            self._save(out / FINAL, self.total_steps)
+        self.dist.barrier()
+        return out / FINAL
+
+
+def _truncate_log(path: Path, step: int) -> None:
+    """Keep the log lines of steps <= `step` (what the resumed checkpoint had done)."""
+    if not path.exists():
+        return
+    kept = []
+    for line in path.read_text().splitlines():
+        try:
+            if json.loads(line)["step"] <= step:
+                kept.append(line)
+        except (json.JSONDecodeError, KeyError):
+            break
+    path.write_text("".join(line + "\n" for line in kept))
