@@ -242,7 +242,7 @@ class SftTrainer:
             lr = self.scheduler.get_last_lr()[0]
             self.optimizer.step()
             self.scheduler.step()
-            record = {"step": step + 1, "epoch": step // self.steps_per_epoch, "loss": self.dist.mean(float(loss)),
+            record = {"step": step + 1, "epoch": step // self.steps_per_epoch, "loss": self.dist.mean(float(loss.detach())),
                       **{k: self.dist.mean(v) for k, v in terms.items()}, "lr": lr, "grad_norm": float(grad_norm),
                       "samples_per_s": self.batch / max(time.perf_counter() - tic, 1e-9)}
             if self.dist.is_main:

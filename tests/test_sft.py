@@ -1,0 +1,99 @@
+"""Stage I training: exact resumption, DDP equals one process, refusals of foreign inputs."""
+
+import json
+import subprocess
+import sys
+from dataclasses import replace
+
+import pytest
+import torch
+
+from wnm3d_cli.errors import UserError
+from wnm3d_cli.models.geometry import GeometryEncoder
+from wnm3d_cli.models.vae import CausalVideoVAE
+from wnm3d_cli.recipe import load_recipe
+from wnm3d_cli.train.checkpoint import open_checkpoint, save_checkpoint
+from wnm3d_cli.train.sft import SftSettings, SftTrainer
+
+TASKS = 6
+
+
+def tiny(recipe):
+    return replace(recipe, sft=replace(recipe.sft, batch_size=2, stage1_epochs=1, checkpoint_every=1, lr=1e-3))
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    root = tmp_path_factory.mktemp("sft")
+    subprocess.run([sys.executable, "-m", "wnm3d_cli.cli", "collect-astar", "--tasks", str(TASKS),
+                    "--out", str(root / "astar"), "--recipe", "smoke"], check=True, capture_output=True)
+    recipe = tiny(load_recipe("smoke"))
+    torch.manual_seed(0)
+    for module, net in (("vae", CausalVideoVAE(recipe.model.vae)), ("geometry", GeometryEncoder(recipe.model.geometry))):
+        save_checkpoint(root / module, model_state=net.state_dict(), recipe=recipe, action_stats={}, step=0,
+                        config={"module": module})
+    return root, recipe
+
+
+def settings(root, out, **kw):
+    return SftSettings(data=[root / "astar"], out=out, vae=root / "vae", geometry=root / "geometry", **kw)
+
+
+def losses(out):
+    return [json.loads(line)["loss"] for line in (out / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_resumed_run_equals_uninterrupted(setup, tmp_path):
+    root, recipe = setup
+    full = SftTrainer(recipe, settings(root, tmp_path / "full")).run()
+    SftTrainer(recipe, settings(root, tmp_path / "cut", max_steps=2)).run()
+    assert not (tmp_path / "cut" / "final").exists() and (tmp_path / "cut" / "step-000002").exists()
+    resumed = SftTrainer(recipe, settings(root, tmp_path / "cut")).run()
+    a, b = open_checkpoint(full).state_dict(), open_checkpoint(resumed).state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert losses(tmp_path / "full") == losses(tmp_path / "cut") and len(losses(tmp_path / "full")) == 3
+    # frozen encoders do not move; trained parts do
+    init_vae = open_checkpoint(root / "vae").state_dict()
+    assert all(torch.equal(a[f"vae.{k}"], v) for k, v in init_vae.items())
+    stats = open_checkpoint(full).action_stats()
+    assert len(stats["q01"]) == 3 and stats["scale"] == 4.0
+
+
+def _ddp_worker(rank, world, init_file, root, out, recipe):
+    import torch.distributed as dist
+
+    from wnm3d_cli.train.distributed import Distributed
+
+    dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=world)
+    torch.set_num_threads(1)
+    SftTrainer(recipe, settings(root, out), Distributed(rank, world)).run()
+    dist.destroy_process_group()
+
+
+def test_ddp_two_processes_match_one(setup, tmp_path):
+    root, recipe = setup
+    single = SftTrainer(recipe, settings(root, tmp_path / "single")).run()
+    torch.multiprocessing.spawn(_ddp_worker, args=(2, str(tmp_path / "pg"), root, tmp_path / "ddp", recipe), nprocs=2)
+    a, b = open_checkpoint(single).state_dict(), open_checkpoint(tmp_path / "ddp").state_dict()
+    for k in a:
+        torch.testing.assert_close(b[k], a[k], rtol=1e-4, atol=1e-5)
+    assert losses(tmp_path / "ddp") == pytest.approx(losses(tmp_path / "single"), rel=1e-4)
+
+
+def test_foreign_inputs_are_refused(setup, tmp_path):
+    root, recipe = setup
+    SftTrainer(recipe, settings(root, tmp_path / "a", max_steps=1)).run()
+    other = replace(recipe, sft=replace(recipe.sft, lr=5e-4))
+    with pytest.raises(UserError, match="holds another run"):
+        SftTrainer(other, settings(root, tmp_path / "a")).run()
+    with pytest.raises(UserError, match="pretrained vae"):
+        SftTrainer(recipe, SftSettings(data=[root / "astar"], out=tmp_path / "b", vae=root / "geometry",
+                                       geometry=root / "geometry")).run()
+    with pytest.raises(UserError, match="--vae"):
+        SftTrainer(recipe, SftSettings(data=[root / "astar"], out=tmp_path / "c")).run()
+    with pytest.raises(UserError, match="another recipe"):
+        SftTrainer(replace(recipe, sim=replace(recipe.sim, hfov_deg=90.0)), settings(root, tmp_path / "d"))
+    two_d = recipe.with_variant("2d")
+    final = SftTrainer(recipe, settings(root, tmp_path / "e")).run()
+    with pytest.raises(UserError, match="WNM-3D checkpoint"):
+        SftTrainer(two_d, settings(root, tmp_path / "f", init=final))
