@@ -1,0 +1,214 @@
+"""World-action model speed on this CPU, as a fraction of the machine's own matmul throughput.
+
+Target: the training step and a 16-step batched sampling call each reach >= 30% of the peak
+fp32 matmul rate measured in the same run. Model FLOPs are counted by
+``torch.utils.flop_counter.FlopCounterMode`` (matmuls, convolutions, attention) over one run of the
+workload; peak is a large square fp32 matmul timed before and after each workload (the higher
+value is used, so the ratio is conservative).
+
+Workloads (the ``cpu`` recipe unless --recipe):
+
+- ``train_step``: one optimiser step of Stage I: frozen VAE / geometry encoder (no gradient) on the
+  history and the 33-frame clip, adapter (or 2-D prefix), context encoders, DiT forward, the
+  world-action loss, backward and AdamW.
+- ``train_step_dit``: the same step with the frozen encoders' outputs given (what a trainer that
+  caches latents runs): prefix module, context encoders, DiT, loss, backward, AdamW.
+- ``sample``: the 16-step ODE sampler with CFG 5 for a batch of conditions (prefix, context and
+  V_0 given): the prefix stream is run once per branch, then two velocity calls per step over
+  the noisy tokens.
+- ``policy_step``: ``sample`` plus encoding its conditions (geometry encoder + adapter or VAE
+  history, context encoders, VAE of I_t): one replanning step of the policy.
+
+The machine is shared: besides wall-clock ratios the script prints ratios of FLOPs per CPU-second
+(process CPU time), which other processes disturb less. Compare rows of one run only.
+
+    .venv/bin/python benchmarks/bench_model.py [--recipe cpu] [--variant 3d] [--threads 1,2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from wnm3d_cli.flow.loss import make_flow_batch, world_action_loss
+from wnm3d_cli.flow.samplers import ode_sample
+from wnm3d_cli.flow.schedule import inference_sigmas, sample_block_indices
+from wnm3d_cli.models.world_model import build_model
+from wnm3d_cli.recipe import load_recipe
+
+TARGET_RATIO = 0.30
+
+
+def timed(fn, repeats: int) -> tuple[float, float]:
+    """Best (wall, cpu) seconds of ``repeats`` calls."""
+    best_wall = best_cpu = float("inf")
+    for _ in range(repeats):
+        w, c = time.perf_counter(), time.process_time()
+        fn()
+        best_wall = min(best_wall, time.perf_counter() - w)
+        best_cpu = min(best_cpu, time.process_time() - c)
+    return best_wall, best_cpu
+
+
+def matmul_peak(n: int = 3072, repeats: int = 3) -> tuple[float, float]:
+    """(FLOP/s per wall second, FLOP/s per CPU second) of an n x n x n fp32 matmul."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    a @ b
+    wall, cpu = timed(lambda: a @ b, repeats)
+    flops = 2.0 * n ** 3
+    return flops / wall, flops / cpu
+
+
+def count_flops(fn) -> int:
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    return counter.get_total_flops()
+
+
+def synthetic_batch(recipe, model, batch: int, generator: torch.Generator) -> dict:
+    m = recipe.model
+    h, w = recipe.sim.height, recipe.sim.width
+    words = "walk past the red sofa into the kitchen then turn left and stop by the fridge".split()
+    texts = [" ".join(words[: 4 + (i % len(words))]) for i in range(batch)]
+    ids, mask = model.tokenize(texts) if model.context_encoder is not None else (None, None)
+    actions = torch.zeros(batch, m.blocks * m.actions_per_block, m.action_width)
+    actions[..., : m.action_dims] = torch.rand(batch, actions.shape[1], m.action_dims, generator=generator) * 2 - 1
+    return {
+        "history": torch.rand(batch, 3, m.history, h, w, generator=generator) * 2 - 1,
+        "video": torch.rand(batch, 3, model.video_frames, h, w, generator=generator) * 2 - 1,
+        "ids": ids, "mask": mask, "actions": actions,
+    }
+
+
+def make_train_step(recipe, model, data: dict, cached: bool, generator: torch.Generator):
+    m = recipe.model
+    optimizer = torch.optim.AdamW(model.trainable_parameters(), lr=recipe.sft.lr, betas=recipe.sft.betas,
+                                  eps=recipe.sft.eps, weight_decay=recipe.sft.weight_decay)
+    action_mask = torch.zeros(m.action_width)
+    action_mask[: m.action_dims] = 1.0
+    batch = data["video"].shape[0]
+    if cached:  # what the frozen encoders would have produced, computed once outside the step
+        with torch.no_grad():
+            latents = model.encode_video(data["video"])
+            if model.variant == "3d":
+                from wnm3d_cli.models.geometry import prepare_geometry_input
+                levels = model.geometry_encoder(prepare_geometry_input(data["history"].transpose(1, 2),
+                                                                      m.geometry.image_size), heads=False).levels
+            else:
+                history_latents = model.vae.encode(data["history"])
+
+    def step() -> None:
+        if cached:
+            video = latents
+            prefix = model.adapter(levels) if model.variant == "3d" else model.prefix2d(history_latents)
+        else:
+            video = model.encode_video(data["video"])
+            prefix = model.encode_prefix(data["history"])
+        context = model.encode_context(data["video"][:, :, 0], data["ids"], data["mask"])
+        indices = sample_block_indices(batch, m.blocks, generator=generator)
+        fb = make_flow_batch(video, data["actions"], indices, actions_per_block=m.actions_per_block,
+                             shift=recipe.flow.shift, T=recipe.flow.train_timesteps, generator=generator)
+        v_video, v_action = model.velocity(prefix, context, fb.video_noisy, fb.action_noisy, fb.sigma_blocks)
+        loss, _ = world_action_loss(v_video, fb.video_target, fb.weight_blocks, v_action, fb.action_target,
+                                    fb.weight_blocks[:, 1:], action_mask, recipe.flow.action_loss_weight)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+
+    return step
+
+
+def make_sample(recipe, model, data: dict, generator: torch.Generator, encode: bool):
+    """The 16-step CFG sampler call; with ``encode`` also the prefix/context/V_0 encoding before it."""
+    m = recipe.model
+    sigmas = inference_sigmas(recipe.flow.sample_steps, recipe.flow.shift, recipe.flow.train_timesteps)
+    current = data["video"][:, :, 0]
+
+    def condition():
+        return (model.encode_prefix(data["history"]), model.encode_context(current, data["ids"], data["mask"]),
+                model.encode_current(current))
+
+    with torch.no_grad():
+        fixed = None if encode else condition()
+
+    @torch.no_grad()
+    def sample() -> None:
+        prefix, context, block0 = condition() if encode else fixed
+        fn, uncond = model.guided_velocity_fns(prefix, context, recipe.flow.cfg_scale)
+        batch = current.shape[0]
+        video0 = torch.randn(batch, m.vae.latent_channels, *model.latent_shape, generator=generator)
+        action0 = torch.randn(batch, m.blocks * m.actions_per_block, m.action_width, generator=generator)
+        ode_sample(fn, video0, action0, sigmas, blocks=m.blocks, cfg_scale=recipe.flow.cfg_scale,
+                   uncond_fn=uncond, video_block0=block0)
+
+    return sample
+
+
+def measure(name: str, fn, threads: int, repeats: int, extra: dict) -> dict:
+    torch.set_num_threads(threads)
+    fn()  # warm-up (allocator, kernels, caches)
+    flops = count_flops(fn)
+    peak_before = matmul_peak()
+    wall, cpu = timed(fn, repeats)
+    peak_after = matmul_peak()
+    peak_wall = max(peak_before[0], peak_after[0])
+    peak_cpu = max(peak_before[1], peak_after[1])
+    achieved, achieved_cpu = flops / wall, flops / cpu
+    ratio = achieved / peak_wall
+    return {
+        "workload": name, "threads": threads, **extra, "gflop": round(flops / 1e9, 3),
+        "wall_s": round(wall, 4), "cpu_s": round(cpu, 4),
+        "achieved_gflops": round(achieved / 1e9, 2), "peak_gflops": round(peak_wall / 1e9, 2),
+        "ratio": round(ratio, 3),
+        "achieved_gflops_per_cpu_s": round(achieved_cpu / 1e9, 2), "peak_gflops_per_cpu_s": round(peak_cpu / 1e9, 2),
+        "ratio_cpu_time": round(achieved_cpu / peak_cpu, 3),
+        "target_ratio": TARGET_RATIO, "meets_target": ratio >= TARGET_RATIO,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--recipe", default="cpu")
+    parser.add_argument("--variant", default=None, choices=[None, "3d", "2d"])
+    parser.add_argument("--threads", default=str(torch.get_num_threads()),
+                        help="comma-separated thread counts, e.g. 1,2")
+    parser.add_argument("--train-batch", type=int, default=None, help="default: the recipe's sft.batch_size")
+    parser.add_argument("--sample-batch", type=int, default=None, help="default: the recipe's grpo.condition_batch")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--workloads", default="train_step,train_step_dit,sample,policy_step")
+    args = parser.parse_args()
+
+    recipe = load_recipe(args.recipe, args.variant)
+    model = build_model(recipe, "cpu", seed=0).train()
+    generator = torch.Generator().manual_seed(0)
+    train_batch = args.train_batch or recipe.sft.batch_size
+    sample_batch = args.sample_batch or recipe.grpo.condition_batch
+    wanted = args.workloads.split(",")
+    train_data = synthetic_batch(recipe, model, train_batch, generator)
+    sample_data = synthetic_batch(recipe, model, sample_batch, generator)
+    extra = {"recipe": recipe.name, "variant": recipe.model.variant, "tokens": model.layout.total}
+    for threads in [int(t) for t in args.threads.split(",")]:
+        if "train_step" in wanted:
+            step = make_train_step(recipe, model, train_data, cached=False, generator=generator)
+            print(json.dumps(measure("train_step", step, threads, args.repeats, {**extra, "batch": train_batch})),
+                  flush=True)
+        if "train_step_dit" in wanted:
+            step = make_train_step(recipe, model, train_data, cached=True, generator=generator)
+            print(json.dumps(measure("train_step_dit", step, threads, args.repeats, {**extra, "batch": train_batch})),
+                  flush=True)
+        for name, encode in (("sample", False), ("policy_step", True)):
+            if name not in wanted:
+                continue
+            model.eval()
+            sample = make_sample(recipe, model, sample_data, generator, encode)
+            print(json.dumps(measure(name, sample, threads, args.repeats,
+                                     {**extra, "batch": sample_batch, "steps": recipe.flow.sample_steps,
+                                      "cfg_scale": recipe.flow.cfg_scale})), flush=True)
+            model.train()
+
+if __name__ == "__main__":
+    main()

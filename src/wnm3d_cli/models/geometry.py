@@ -1,0 +1,440 @@
+"""Feed-forward multi-view geometry encoder with the VGGT / VGGT-Omega structure.
+
+Each of the K views is cut into `patch_size` patches by a strided convolution; every view's token
+sequence is ``[camera | registers | patches]``. The aggregator then runs `depth` pairs of blocks:
+a *frame* block (attention within one view's tokens) followed by a *global* block (attention over
+all K views' tokens). The output of pair i is ``concat(frame_out_i, global_out_i)`` (width
+2 * width), as in VGGT; the `levels` pairs named by the recipe are exposed to the adapter as patch
+grids ``[B, K, H_s, W_s, 2 * width]``.
+
+Positions: 2-D rotary embeddings (RoPE-2D, VGGT's frequency 100) on queries and keys, with the
+camera and register tokens at position (0, 0) and patch (r, c) at (r + 1, c + 1); there is no
+learned absolute position embedding. Views are otherwise exchangeable: the only view identity is
+that view 0 takes the "first" camera/register tokens and views 1..K-1 share the "other" ones
+(VGGT's reference-frame convention), so permuting views 1..K-1 permutes their outputs.
+
+Pretraining heads (the encoder is frozen afterwards):
+- depth: a DPT head over the four selected levels predicting log-depth per pixel (depth = exp).
+- camera: a small transformer trunk over the K camera tokens of the last block, predicting the
+  planar pose of each view relative to view 0 as ``(dx, dy, sin dyaw, cos dyaw)``: (dx, dy) is
+  view k's camera position in view 0's local frame (+x forward, +y left, metres, the conventions
+  of ``sim/geometry.py``) and dyaw = yaw_k - yaw_0. View 0's pose is identity by definition and is
+  set so, not predicted.
+
+Names follow the vggt code (``aggregator.patch_embed.proj``, ``aggregator.camera_token``,
+``aggregator.frame_blocks.{i}.attn.qkv``, ``ls1.gamma``, ``depth_head.scratch.refinenet1``, ...) so a
+VGGT-Omega state dict maps in by a name table.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ..errors import UserError
+from ..recipe import GeometryConfig
+
+ROPE_FREQ = 100.0  # VGGT's RoPE-2D base frequency
+LAYER_SCALE_INIT = 0.01  # VGGT's block layer-scale init
+MLP_RATIO = 4.0
+POSE_DIM = 4  # (dx, dy, sin dyaw, cos dyaw)
+LOG_DEPTH_INIT = math.log(3.0)  # indoor scenes: start the depth head near 3 m
+_RESNET_MEAN = (0.485, 0.456, 0.406)
+_RESNET_STD = (0.229, 0.224, 0.225)
+
+
+@dataclass
+class GeometryOutput:
+    """What the encoder returns; `depth`, `log_depth` and `pose` are None when heads are skipped."""
+
+    levels: list[torch.Tensor]  # each [B, K, H_s, W_s, 2 * width]
+    depth: torch.Tensor | None = None  # [B, K, S, S] metres
+    log_depth: torch.Tensor | None = None  # [B, K, S, S]
+    pose: torch.Tensor | None = None  # [B, K, 4] relative to view 0
+
+
+# ---------------------------------------------------------------------------------------------
+# transformer pieces
+
+
+def rope_tables(pos: torch.Tensor, head_dim: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """cos/sin tables [L, head_dim] for 2-D positions [L, 2] (row, col).
+
+    The first half of each head's channels rotates with the row, the second half with the column;
+    within a half, channel pairs (i, i + d/2) rotate at frequency ROPE_FREQ^(-2i/d). Computed once per
+    forward and shared by every block (the positions do not change between blocks).
+    """
+    d = head_dim // 2
+    inv = 1.0 / (ROPE_FREQ ** (torch.arange(0, d, 2, device=pos.device, dtype=torch.float32) / d))
+    ang = pos.to(torch.float32)[..., None] * inv  # [L, 2, d/2]
+    ang = torch.cat([ang, ang], dim=-1).flatten(-2)  # [L, head_dim]: row half, then column half
+    return ang.cos(), ang.sin()
+
+
+def _rotate_halves(x: torch.Tensor) -> torch.Tensor:
+    """Rotate-half applied separately to the row half and the column half of the last axis."""
+    q = x.unflatten(-1, (2, 2, x.shape[-1] // 4))
+    return torch.stack((-q[..., 1, :], q[..., 0, :]), dim=-2).flatten(-3)
+
+
+def apply_rope_2d(x: torch.Tensor, tables: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+    """Rotate [N, heads, L, D] queries or keys by the tables of :func:`rope_tables` ([L, D])."""
+    cos, sin = (t.to(x.dtype) for t in tables)
+    return x * cos + _rotate_halves(x) * sin
+
+
+class Attention(nn.Module):
+    def __init__(self, dim: int, heads: int, rope: bool = True) -> None:
+        super().__init__()
+        if dim % heads or (dim // heads) % 4:
+            raise UserError(f"geometry width {dim} must split into {heads} heads of a multiple of 4 channels")
+        self.heads = heads
+        self.qkv = nn.Linear(dim, dim * 3)
+        self.q_norm = nn.LayerNorm(dim // heads)
+        self.k_norm = nn.LayerNorm(dim // heads)
+        self.proj = nn.Linear(dim, dim)
+        self.rope = rope
+
+    def forward(self, x: torch.Tensor, rope: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+        n, length, dim = x.shape
+        q, k, v = self.qkv(x).view(n, length, 3, self.heads, dim // self.heads).permute(2, 0, 3, 1, 4)
+        q, k = self.q_norm(q), self.k_norm(k)
+        if self.rope and rope is not None:
+            q, k = apply_rope_2d(q, rope), apply_rope_2d(k, rope)
+        y = F.scaled_dot_product_attention(q, k, v)
+        return self.proj(y.transpose(1, 2).reshape(n, length, dim))
+
+
+class Mlp(nn.Module):
+    def __init__(self, dim: int, hidden: int, out: int | None = None) -> None:
+        super().__init__()
+        self.fc1 = nn.Linear(dim, hidden)
+        self.fc2 = nn.Linear(hidden, out if out is not None else dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.fc2(F.gelu(self.fc1(x)))
+
+
+class LayerScale(nn.Module):
+    def __init__(self, dim: int, init: float | None = None) -> None:
+        super().__init__()
+        self.gamma = nn.Parameter(torch.full((dim,), LAYER_SCALE_INIT if init is None else init))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x * self.gamma
+
+
+class Block(nn.Module):
+    """Pre-norm transformer block with qk-norm, RoPE-2D and layer scale (VGGT's)."""
+
+    def __init__(self, dim: int, heads: int, rope: bool = True) -> None:
+        super().__init__()
+        self.norm1 = nn.LayerNorm(dim)
+        self.attn = Attention(dim, heads, rope=rope)
+        self.ls1 = LayerScale(dim)
+        self.norm2 = nn.LayerNorm(dim)
+        self.mlp = Mlp(dim, int(dim * MLP_RATIO))
+        self.ls2 = LayerScale(dim)
+
+    def forward(self, x: torch.Tensor, rope: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+        x = x + self.ls1(self.attn(self.norm1(x), rope))
+        return x + self.ls2(self.mlp(self.norm2(x)))
+
+
+class PatchEmbed(nn.Module):
+    def __init__(self, patch: int, dim: int) -> None:
+        super().__init__()
+        self.proj = nn.Conv2d(3, dim, patch, stride=patch)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.proj(x).flatten(2).transpose(1, 2)
+
+
+def _first_and_others(token: torch.Tensor, b: int, k: int) -> torch.Tensor:
+    """[1, 2, n, C] -> [B*K, n, C]: index 0 for view 0, index 1 for views 1..K-1."""
+    first = token[:, :1].expand(b, 1, *token.shape[2:])
+    others = token[:, 1:].expand(b, k - 1, *token.shape[2:])
+    return torch.cat([first, others], dim=1).reshape(b * k, *token.shape[2:])
+
+
+class Aggregator(nn.Module):
+    """Alternating frame/global attention over [camera | registers | patches] tokens of K views."""
+
+    def __init__(self, cfg: GeometryConfig) -> None:
+        super().__init__()
+        self.patch_size = cfg.patch_size
+        self.registers = cfg.registers
+        self.patch_start_idx = 1 + cfg.registers
+        self.patch_embed = PatchEmbed(cfg.patch_size, cfg.width)
+        self.frame_blocks = nn.ModuleList(Block(cfg.width, cfg.heads) for _ in range(cfg.depth))
+        self.global_blocks = nn.ModuleList(Block(cfg.width, cfg.heads) for _ in range(cfg.depth))
+        self.camera_token = nn.Parameter(torch.randn(1, 2, 1, cfg.width) * 1e-6)
+        self.register_token = nn.Parameter(torch.randn(1, 2, cfg.registers, cfg.width) * 1e-6)
+        self.register_buffer("_resnet_mean", torch.tensor(_RESNET_MEAN).view(1, 1, 3, 1, 1), persistent=False)
+        self.register_buffer("_resnet_std", torch.tensor(_RESNET_STD).view(1, 1, 3, 1, 1), persistent=False)
+
+    def positions(self, hs: int, ws: int, device: torch.device) -> torch.Tensor:
+        """[1 + R + hs*ws, 2] (row, col) of one view's tokens: special tokens at 0, patches from 1."""
+        rows = torch.arange(hs, device=device).repeat_interleave(ws)
+        cols = torch.arange(ws, device=device).repeat(hs)
+        patch = torch.stack([rows, cols], dim=-1) + 1
+        special = torch.zeros(self.patch_start_idx, 2, dtype=patch.dtype, device=device)
+        return torch.cat([special, patch], dim=0)
+
+    def forward(self, frames: torch.Tensor, keep: set[int]) -> dict[int, torch.Tensor]:
+        """frames [B, K, 3, S, S] in [-1, 1] -> {pair index: [B, K, P, 2C]} for the pairs in `keep`."""
+        b, k, _, h, w = frames.shape
+        x = ((frames + 1.0) * 0.5 - self._resnet_mean.to(frames.dtype)) / self._resnet_std.to(frames.dtype)
+        patches = self.patch_embed(x.reshape(b * k, 3, h, w))
+        hs, ws = h // self.patch_size, w // self.patch_size
+        tokens = torch.cat([
+            _first_and_others(self.camera_token, b, k),
+            _first_and_others(self.register_token, b, k),
+            patches,
+        ], dim=1)
+        n, p, c = tokens.shape
+        head_dim = c // self.frame_blocks[0].attn.heads if len(self.frame_blocks) else c
+        rope_frame = rope_tables(self.positions(hs, ws, frames.device), head_dim)
+        rope_global = tuple(t.repeat(k, 1) for t in rope_frame)  # the same per-view positions, K times
+        out: dict[int, torch.Tensor] = {}
+        for i, (frame_block, global_block) in enumerate(zip(self.frame_blocks, self.global_blocks)):
+            tokens = frame_block(tokens.reshape(n, p, c), rope_frame)
+            frame_out = tokens.view(b, k, p, c)
+            tokens = global_block(tokens.reshape(b, k * p, c), rope_global)
+            if i in keep:
+                out[i] = torch.cat([frame_out, tokens.view(b, k, p, c)], dim=-1)
+        return out
+
+
+# ---------------------------------------------------------------------------------------------
+# heads
+
+
+class ResidualConvUnit(nn.Module):
+    def __init__(self, features: int) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(features, features, 3, padding=1)
+        self.conv2 = nn.Conv2d(features, features, 3, padding=1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.conv2(F.relu(self.conv1(F.relu(x)))) + x
+
+
+class FeatureFusionBlock(nn.Module):
+    def __init__(self, features: int, has_residual: bool = True) -> None:
+        super().__init__()
+        self.resConfUnit1 = ResidualConvUnit(features) if has_residual else None
+        self.resConfUnit2 = ResidualConvUnit(features)
+        self.out_conv = nn.Conv2d(features, features, 1)
+
+    def forward(self, x: torch.Tensor, skip: torch.Tensor | None, size: tuple[int, int]) -> torch.Tensor:
+        if skip is not None and self.resConfUnit1 is not None:
+            x = x + self.resConfUnit1(skip)
+        x = self.resConfUnit2(x)
+        x = F.interpolate(x, size=size, mode="bilinear", align_corners=True)
+        return self.out_conv(x)
+
+
+class Scratch(nn.Module):
+    def __init__(self, in_channels: list[int], features: int) -> None:
+        super().__init__()
+        for i, ch in enumerate(in_channels, start=1):
+            setattr(self, f"layer{i}_rn", nn.Conv2d(ch, features, 3, padding=1, bias=False))
+        self.refinenet1 = FeatureFusionBlock(features)
+        self.refinenet2 = FeatureFusionBlock(features)
+        self.refinenet3 = FeatureFusionBlock(features)
+        self.refinenet4 = FeatureFusionBlock(features, has_residual=False)
+        self.output_conv1 = nn.Conv2d(features, features // 2, 3, padding=1)
+        self.output_conv2 = nn.Sequential(
+            nn.Conv2d(features // 2, 32, 3, padding=1), nn.ReLU(), nn.Conv2d(32, 1, 1)
+        )
+        nn.init.constant_(self.output_conv2[2].bias, LOG_DEPTH_INIT)
+
+
+class DPTHead(nn.Module):
+    """DPT depth head over four token levels: grids at 4x, 2x, 1x, 1/2x the patch grid, fused coarse to fine."""
+
+    def __init__(self, dim_in: int, features: int) -> None:
+        super().__init__()
+        chans = [features, features * 2, features * 4, features * 4]  # VGGT: 256, 512, 1024, 1024
+        self.norm = nn.LayerNorm(dim_in)
+        self.projects = nn.ModuleList(nn.Conv2d(dim_in, c, 1) for c in chans)
+        self.resize_layers = nn.ModuleList([
+            nn.ConvTranspose2d(chans[0], chans[0], 4, stride=4),
+            nn.ConvTranspose2d(chans[1], chans[1], 2, stride=2),
+            nn.Identity(),
+            nn.Conv2d(chans[3], chans[3], 3, stride=2, padding=1),
+        ])
+        self.scratch = Scratch(chans, features)
+
+    def forward(self, levels: list[torch.Tensor], image_size: tuple[int, int]) -> torch.Tensor:
+        """levels: 4 x [N, Hs, Ws, dim_in] -> log-depth [N, H, W]."""
+        s = self.scratch
+        maps = []
+        for i, x in enumerate(levels):
+            x = self.norm(x).permute(0, 3, 1, 2)
+            x = self.resize_layers[i](self.projects[i](x))
+            maps.append(getattr(s, f"layer{i + 1}_rn")(x))
+        l1, l2, l3, l4 = maps
+        path = s.refinenet4(l4, None, l3.shape[-2:])
+        path = s.refinenet3(path, l3, l2.shape[-2:])
+        path = s.refinenet2(path, l2, l1.shape[-2:])
+        path = s.refinenet1(path, l1, (2 * l1.shape[-2], 2 * l1.shape[-1]))
+        out = F.interpolate(s.output_conv1(path), size=image_size, mode="bilinear", align_corners=True)
+        return s.output_conv2(out)[:, 0]
+
+
+class CameraHead(nn.Module):
+    """Transformer trunk over the K camera tokens -> pose of every view relative to view 0."""
+
+    def __init__(self, dim_in: int, heads: int, trunk: int) -> None:
+        super().__init__()
+        self.token_norm = nn.LayerNorm(dim_in)
+        self.trunk = nn.ModuleList(Block(dim_in, heads, rope=False) for _ in range(trunk))
+        self.trunk_norm = nn.LayerNorm(dim_in)
+        self.pose_branch = Mlp(dim_in, dim_in // 2, POSE_DIM)
+
+    def forward(self, camera_tokens: torch.Tensor) -> torch.Tensor:
+        """[B, K, dim_in] -> [B, K, 4]; view 0 is identity (0, 0, 0, 1)."""
+        x = self.token_norm(camera_tokens)
+        for block in self.trunk:
+            x = block(x)
+        pose = self.pose_branch(self.trunk_norm(x))
+        identity = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=pose.dtype, device=pose.device)
+        return torch.cat([identity.expand(pose.shape[0], 1, POSE_DIM), pose[:, 1:]], dim=1)
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+def _check_config(cfg: GeometryConfig) -> None:
+    if cfg.image_size % cfg.patch_size:
+        raise UserError(f"model.geometry.image_size {cfg.image_size} must be a multiple of patch_size {cfg.patch_size}")
+    if (cfg.image_size // cfg.patch_size) % 2:
+        raise UserError("model.geometry.image_size / patch_size must be even (the depth head halves the grid)")
+    if len(cfg.levels) != 4:
+        raise UserError(f"model.geometry.levels must name 4 blocks (the DPT depth head reads four), got {list(cfg.levels)}")
+    if any(not 0 <= lv < cfg.depth for lv in cfg.levels) or list(cfg.levels) != sorted(set(cfg.levels)):
+        raise UserError(f"model.geometry.levels must be increasing block indices in [0, {cfg.depth}), got {list(cfg.levels)}")
+    if cfg.head_width < 2 or cfg.camera_trunk < 0 or cfg.registers < 0:
+        raise UserError("model.geometry.head_width must be at least 2 and camera_trunk, registers non-negative")
+
+
+class GeometryEncoder(nn.Module):
+    """frames [B, K, 3, S, S] in [-1, 1] -> selected level grids, plus depth and pose for pretraining."""
+
+    def __init__(self, cfg: GeometryConfig) -> None:
+        super().__init__()
+        _check_config(cfg)
+        self.cfg = cfg
+        self.levels_idx = tuple(cfg.levels)
+        self.aggregator = Aggregator(cfg)
+        self.depth_head = DPTHead(2 * cfg.width, cfg.head_width)
+        self.camera_head = CameraHead(2 * cfg.width, cfg.heads, cfg.camera_trunk)
+
+    @property
+    def level_dim(self) -> int:
+        return 2 * self.cfg.width
+
+    @property
+    def level_dims(self) -> list[int]:
+        return [self.level_dim] * len(self.levels_idx)
+
+    @property
+    def grid(self) -> tuple[int, int]:
+        """(H_s, W_s) of the patch grid."""
+        g = self.cfg.image_size // self.cfg.patch_size
+        return g, g
+
+    def forward(self, frames: torch.Tensor, heads: bool = True) -> GeometryOutput:
+        s = self.cfg.image_size
+        if frames.dim() != 5 or frames.shape[2] != 3 or frames.shape[3] != s or frames.shape[4] != s:
+            raise UserError(f"geometry input must be [B, K, 3, {s}, {s}], got {tuple(frames.shape)}")
+        b, k = frames.shape[:2]
+        last = self.cfg.depth - 1
+        tokens = self.aggregator(frames, set(self.levels_idx) | ({last} if heads else set()))
+        hs, ws = self.grid
+        start = self.aggregator.patch_start_idx
+        levels = [tokens[i][:, :, start:].reshape(b, k, hs, ws, self.level_dim) for i in self.levels_idx]
+        if not heads:
+            return GeometryOutput(levels=levels)
+        log_depth = self.depth_head([lv.reshape(b * k, hs, ws, -1) for lv in levels], (s, s)).view(b, k, s, s)
+        pose = self.camera_head(tokens[last][:, :, 0])
+        return GeometryOutput(levels=levels, depth=log_depth.exp(), log_depth=log_depth, pose=pose)
+
+
+# ---------------------------------------------------------------------------------------------
+# inputs and targets
+
+
+def prepare_geometry_input(frames, size: int) -> torch.Tensor:
+    """History frames -> the encoder's square input in [-1, 1].
+
+    Accepts uint8 RGB ``[..., H, W, 3]`` (numpy or torch, the simulator's layout) or a float tensor
+    ``[..., 3, H, W]`` already in [-1, 1] (the backbone's layout). Frames are resized (not cropped)
+    to `size` x `size` with antialiased bilinear filtering, as the paper resizes its 160x320 history to
+    512x512 for VGGT-Omega.
+    """
+    if isinstance(frames, np.ndarray):
+        frames = torch.from_numpy(np.ascontiguousarray(frames))
+    if not isinstance(frames, torch.Tensor):
+        raise UserError(f"geometry frames must be an array or tensor, got {type(frames).__name__}")
+    if frames.dtype == torch.uint8:
+        if frames.dim() < 3 or frames.shape[-1] != 3:
+            raise UserError(f"uint8 geometry frames must be [..., H, W, 3], got {tuple(frames.shape)}")
+        x = frames.movedim(-1, -3).float() / 127.5 - 1.0
+    elif frames.is_floating_point():
+        if frames.dim() < 3 or frames.shape[-3] != 3:
+            raise UserError(f"float geometry frames must be [..., 3, H, W], got {tuple(frames.shape)}")
+        x = frames.float()
+    else:
+        raise UserError(f"geometry frames must be uint8 or float, got {frames.dtype}")
+    lead = x.shape[:-3]
+    x = x.reshape(-1, *x.shape[-3:])
+    if x.shape[-2:] != (size, size):
+        x = F.interpolate(x, size=(size, size), mode="bilinear", align_corners=False, antialias=True)
+    return x.clamp(-1.0, 1.0).reshape(*lead, 3, size, size)
+
+
+def prepare_geometry_depth(depth, size: int) -> torch.Tensor:
+    """Depth ``[..., H, W]`` (metres) -> ``[..., size, size]`` by nearest sampling (no mixed edges)."""
+    d = torch.as_tensor(np.asarray(depth) if not isinstance(depth, torch.Tensor) else depth).float()
+    lead = d.shape[:-2]
+    d = d.reshape(-1, 1, *d.shape[-2:])
+    if d.shape[-2:] != (size, size):
+        d = F.interpolate(d, size=(size, size), mode="nearest-exact")
+    return d.reshape(*lead, size, size)
+
+
+def relative_poses(poses) -> torch.Tensor:
+    """World poses ``[..., K, 3]`` (x, y, yaw) -> ``[..., K, 3]`` (dx, dy, dyaw) relative to view 0.
+
+    Uses the frame conventions of ``sim/geometry.py`` (view k's position in view 0's local frame,
+    yaw difference wrapped to [-pi, pi)).
+    """
+    from ..sim.geometry import world_to_local, wrap_angle
+
+    p = np.asarray(poses.detach().cpu() if isinstance(poses, torch.Tensor) else poses, dtype=np.float64)
+    if p.ndim < 2 or p.shape[-1] != 3:
+        raise UserError(f"poses must be [..., K, 3], got {p.shape}")
+    flat = p.reshape(-1, *p.shape[-2:])
+    out = np.empty_like(flat)
+    for i, seq in enumerate(flat):
+        out[i, :, :2] = world_to_local(seq[0], seq[:, :2])
+        out[i, :, 2] = wrap_angle(seq[:, 2] - seq[0, 2])
+    return torch.from_numpy(out.reshape(p.shape)).float()
+
+
+def pose_encoding(rel: torch.Tensor) -> torch.Tensor:
+    """(dx, dy, dyaw) -> (dx, dy, sin dyaw, cos dyaw), the camera head's target."""
+    return torch.cat([rel[..., :2], rel[..., 2:3].sin(), rel[..., 2:3].cos()], dim=-1)
+
+
+def pose_decoding(enc: torch.Tensor) -> torch.Tensor:
+    """(dx, dy, s, c) -> (dx, dy, atan2(s, c))."""
+    return torch.cat([enc[..., :2], torch.atan2(enc[..., 2:3], enc[..., 3:4])], dim=-1)

@@ -1,0 +1,263 @@
+"""The assembled world-action model: frozen encoders, the history prefix, the context, the DiT.
+
+``WorldActionModel(recipe)`` holds
+
+- ``vae`` (frozen): video <-> latents; encodes the current frame and future frames (V_0..V_B), and
+  for WNM-2D also the RGB history;
+- WNM-3D: ``geometry_encoder`` (frozen) + ``adapter`` (trainable) -> prefix C_t on the adapter
+  lattice; WNM-2D: ``prefix2d`` (the native VAE-latent history pathway: its patch embedding starts
+  as a copy of the DiT's, a Wan2.2 checkpoint fills both; it is a separate tensor so that
+  checkpoints hold no shared storage);
+- ``context_encoder`` (embedded default, trainable): tokenizer + small text and image encoders.
+  At ``model.context.kind = "umt5-clip"`` the encoders are external and frozen; their outputs
+  (umT5 ``[B, 512, 4096]``, CLIP ``[B, 257, 1280]``) are inputs to :meth:`encode_context`;
+- ``dit``: :class:`~wnm3d_cli.models.dit.WorldActionDiT`.
+
+The two variants differ only in the prefix modules (``geometry_encoder.*`` + ``adapter.*`` versus
+``prefix2d.*``); every other parameter name and shape is shared.
+
+Classifier-free guidance. The unconditional branch drops the instruction only: its text tokens are
+hidden from cross-attention (:meth:`Context.without_instruction`), while the history prefix, the
+current frame's latent V_0 and its image tokens stay. This mirrors Wan/DreamZero image-to-video
+guidance (the negative branch changes the text, keeps the image conditioning) and the paper's code,
+which guides the video branch (scale 5) and steps actions with the conditional velocity (the
+samplers' ``guide_action=False``). Training drops the same tokens with probability
+``flow.cond_dropout`` so that the unconditional velocity is learned.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor, nn
+
+from ..errors import UserError
+from ..recipe import Recipe
+from .adapter import SceneToTokenAdapter
+from .context import Context, ContextEncoder
+from .dit import WAN_MODULES, DitCache, SequenceLayout, WorldActionDiT, dit_breakdown, param_count
+from .geometry import GeometryEncoder, prepare_geometry_input
+from .prefix2d import RgbHistoryPrefix
+from .vae import CausalVideoVAE
+
+CLIP_DIM = 1280  # CLIP ViT-H/14 token width (Wan's image encoder)
+CLIP_TOKENS = 257  # 1 class token + 16 x 16 patches
+
+
+def _frozen(module: nn.Module) -> nn.Module:
+    module.requires_grad_(False)
+    return module.eval()
+
+
+class WorldActionModel(nn.Module):
+    """WNM-3D or WNM-2D (``recipe.model.variant``); see the module docstring."""
+
+    def __init__(self, recipe: Recipe):
+        super().__init__()
+        m = recipe.model
+        self.recipe, self.variant = recipe, m.variant
+        self.blocks, self.actions_per_block = m.blocks, m.actions_per_block
+        self.action_dims, self.action_width = m.action_dims, m.action_width
+        self.frame_hw = (recipe.sim.height, recipe.sim.width)
+        self.embedded_context = m.context.kind == "embedded"
+
+        self.vae = _frozen(CausalVideoVAE(m.vae))
+        h, w = recipe.sim.height // m.vae.spatial_stride, recipe.sim.width // m.vae.spatial_stride
+        latents_per_block = m.frames_per_block // m.vae.temporal_stride
+        self.video_frames = 1 + m.blocks * m.frames_per_block  # I_t and the future frames
+        self.latent_shape = (1 + m.blocks * latents_per_block, h, w)
+        history_latents = 1 + (m.history - 1) // m.vae.temporal_stride
+        _, ph, pw = m.dit.patch
+        if h % ph or w % pw:
+            raise UserError(f"the {h}x{w} latent grid is not divisible by model.dit.patch {list(m.dit.patch)}")
+        prefix_grid = tuple(m.adapter.lattice) if m.variant == "3d" else (history_latents, h // ph, w // pw)
+
+        self.dit = WorldActionDiT(m.dit, m.vae.latent_channels, m.action_width, m.blocks, m.actions_per_block,
+                                  self.latent_shape, prefix_grid,
+                                  clip_dim=None if self.embedded_context else CLIP_DIM)
+        self.geometry_encoder: GeometryEncoder | None = None
+        self.adapter: SceneToTokenAdapter | None = None
+        self.prefix2d: RgbHistoryPrefix | None = None
+        if m.variant == "3d":
+            self.geometry_encoder = _frozen(GeometryEncoder(m.geometry))
+            source_shape = (m.history, *self.geometry_encoder.grid)
+            self.adapter = SceneToTokenAdapter(m.adapter, self.geometry_encoder.level_dims, source_shape, m.dit.dim)
+        else:
+            self.prefix2d = RgbHistoryPrefix(m.vae.latent_channels, m.dit.patch, m.dit.dim,
+                                             fourier_bands=m.adapter.fourier_bands)
+            with torch.no_grad():  # start as the DiT's own patch embedding (the native pathway)
+                self.prefix2d.patch_embedding.weight.copy_(self.dit.patch_embedding.weight)
+                self.prefix2d.patch_embedding.bias.copy_(self.dit.patch_embedding.bias)
+        self.context_encoder = (ContextEncoder(m.context, m.dit.text_dim, m.dit.text_len, m.dit.image_tokens,
+                                               self.frame_hw) if self.embedded_context else None)
+
+    # ---- bookkeeping ----------------------------------------------------------------------
+
+    @property
+    def layout(self) -> SequenceLayout:
+        return self.dit.layout
+
+    def frozen_modules(self) -> list[nn.Module]:
+        return [mod for mod in (self.vae, self.geometry_encoder) if mod is not None]
+
+    def train(self, mode: bool = True) -> "WorldActionModel":
+        super().train(mode)
+        for mod in self.frozen_modules():
+            mod.eval()
+        return self
+
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        """Every parameter the optimiser updates: DiT, adapter or 2-D prefix, embedded context encoders."""
+        return [p for p in self.parameters() if p.requires_grad]
+
+    def parameter_counts(self) -> dict:
+        """Parameter counts per module (works on the meta device)."""
+        counts = {
+            "dit": param_count(self.dit),
+            "adapter": param_count(self.adapter),
+            "geometry_encoder": param_count(self.geometry_encoder),
+            "vae": param_count(self.vae),
+            "prefix2d": param_count(self.prefix2d),
+            "context_encoders": param_count(self.context_encoder),
+            "trainable": sum(p.numel() for p in self.trainable_parameters()),
+            "frozen": sum(p.numel() for p in self.parameters() if not p.requires_grad),
+            "total": sum(p.numel() for p in self.parameters()),
+            "dit_parts": dit_breakdown(self.dit),
+            "dit_wan_backbone": sum(param_count(getattr(self.dit, n)) for n in WAN_MODULES),
+            "dit_per_block": param_count(self.dit.blocks[0]) if len(self.dit.blocks) else 0,
+        }
+        if self.adapter is not None:
+            counts["adapter_parts"] = dict(self.adapter.parameter_groups())
+        if self.context_encoder is not None:
+            counts["context_parts"] = {"text_encoder": param_count(self.context_encoder.text_encoder),
+                                       "image_encoder": param_count(self.context_encoder.image_encoder)}
+        return counts
+
+    # ---- encoders -------------------------------------------------------------------------
+
+    def _check_frames(self, frames: Tensor, name: str, count: int | None = None) -> None:
+        if frames.dim() != 5 or frames.shape[1] != 3 or tuple(frames.shape[3:]) != self.frame_hw:
+            raise ValueError(f"{name} must be [B, 3, T, {self.frame_hw[0]}, {self.frame_hw[1]}], got {list(frames.shape)}")
+        if count is not None and frames.shape[2] != count:
+            raise ValueError(f"{name} must hold {count} frames, got {frames.shape[2]}")
+
+    @torch.no_grad()
+    def encode_video(self, frames: Tensor) -> Tensor:
+        """[B, 3, 1 + B*N_v, H, W] (I_t then the future) -> latents [B, C, 1 + L_b*B, h, w] (frozen VAE)."""
+        self._check_frames(frames, "video", self.video_frames)
+        return self.vae.encode(frames)
+
+    @torch.no_grad()
+    def encode_current(self, current_frame: Tensor) -> Tensor:
+        """I_t [B, 3, H, W] -> its latent, block zero V_0 [B, C, 1, h, w]."""
+        return self.vae.encode(current_frame.unsqueeze(2))
+
+    def encode_prefix(self, history: Tensor) -> Tensor:
+        """History frames [B, 3, K, H, W] in [-1, 1] -> clean prefix C_t [B, N_c, dim].
+
+        The frozen encoders run without gradient; the adapter (3-D) or the 2-D prefix projection
+        is differentiable.
+        """
+        self._check_frames(history, "history", self.recipe.model.history)
+        if self.variant == "3d":
+            size = self.recipe.model.geometry.image_size
+            with torch.no_grad():
+                levels = self.geometry_encoder(prepare_geometry_input(history.transpose(1, 2), size), heads=False).levels
+            return self.adapter(levels)
+        with torch.no_grad():
+            latents = self.vae.encode(history)
+        return self.prefix2d(latents)
+
+    def tokenize(self, instructions: str | Sequence[str]) -> tuple[Tensor, Tensor]:
+        """Instruction ids and mask for the embedded text encoder."""
+        if self.context_encoder is None:
+            raise UserError("this recipe uses external umT5 embeddings (model.context.kind = 'umt5-clip'); "
+                            "pass text_embeddings to encode_context")
+        ids, mask = self.context_encoder.tokenizer(instructions)
+        device = self.dit.patch_embedding.weight.device
+        return ids.to(device), mask.to(device)
+
+    def encode_context(self, current_frame: Tensor | None = None, tokens: Tensor | None = None,
+                       token_mask: Tensor | None = None, *, text_embeddings: Tensor | None = None,
+                       text_mask: Tensor | None = None, clip_tokens: Tensor | None = None) -> Context:
+        """G_t = [E_img(I_t); E_text(instruction)].
+
+        Embedded: ``current_frame`` [B, 3, H, W] and instruction ``tokens``/``token_mask`` from
+        :meth:`tokenize`. Paper scale: precomputed ``text_embeddings`` [B, 512, 4096] (+ ``text_mask``)
+        and ``clip_tokens`` [B, 257, 1280] of the current frame.
+        """
+        if self.context_encoder is not None:
+            if current_frame is None or tokens is None:
+                raise ValueError("the embedded context needs current_frame and tokens")
+            mask = token_mask if token_mask is not None else tokens != 0
+            return self.context_encoder(current_frame, tokens, mask)
+        if text_embeddings is None or clip_tokens is None:
+            raise ValueError("the umt5-clip context needs text_embeddings and clip_tokens")
+        mask = text_mask if text_mask is not None else torch.ones(text_embeddings.shape[:2], dtype=torch.bool,
+                                                                  device=text_embeddings.device)
+        return Context(text_embeddings, mask.bool(), 0, clip_tokens)
+
+    # ---- velocities -----------------------------------------------------------------------
+
+    def velocity(self, prefix: Tensor, context: Context, video_x: Tensor, action_x: Tensor,
+                 sigma_blocks: Tensor) -> tuple[Tensor, Tensor]:
+        """(v_video, v_action) for noisy latents and actions; differentiable (training, replay)."""
+        return self.dit(prefix, video_x, action_x, sigma_blocks, context.tokens, context.mask, clip=context.clip)
+
+    def prepare(self, prefix: Tensor, context: Context) -> DitCache:
+        """The per-condition cache (prefix stream, context keys/values) reused by every sampler step."""
+        return self.dit.prepare(prefix, context.tokens, context.mask, clip=context.clip)
+
+    def velocity_fn(self, prefix: Tensor, context: Context, *, unconditional: bool = False):
+        """A sampler velocity function ``fn(video_x, action_x, sigma_blocks)`` for one condition batch.
+
+        Runs the clean prefix once and then only the noisy tokens per call (no gradient); the
+        result equals :meth:`velocity`. ``unconditional`` gives the CFG branch (instruction dropped).
+        """
+        cache = self.prepare(prefix, context.without_instruction() if unconditional else context)
+
+        @torch.no_grad()
+        def fn(video_x: Tensor, action_x: Tensor, sigma_blocks: Tensor) -> tuple[Tensor, Tensor]:
+            return self.dit.forward_cached(cache, video_x, action_x, sigma_blocks)
+
+        return fn
+
+    def guided_velocity_fns(self, prefix: Tensor, context: Context, cfg_scale: float):
+        """``(fn, uncond_fn)`` for the samplers; ``uncond_fn`` is None at scale 1 (no extra pass)."""
+        fn = self.velocity_fn(prefix, context)
+        return fn, (None if cfg_scale == 1.0 else self.velocity_fn(prefix, context, unconditional=True))
+
+
+def build_model(recipe: Recipe, device: str | torch.device = "cpu", seed: int | None = None) -> WorldActionModel:
+    """Build the model on ``device``; ``"meta"`` allocates no memory (parameter counts, layouts).
+
+    With ``seed`` the random initialisation is reproducible and leaves the global RNG untouched.
+    """
+    device = torch.device(device)
+    if device.type == "meta":
+        with torch.device("meta"):
+            return WorldActionModel(recipe)
+    if seed is None:
+        return WorldActionModel(recipe).to(device)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return WorldActionModel(recipe).to(device)
+
+
+def sequence_info(model: WorldActionModel) -> dict:
+    """The token layout of the denoising sequence and of the cross-attention context."""
+    layout = model.layout
+    info = layout.describe()
+    info["prefix_grid"] = list(model.dit.prefix_grid)
+    info["visual_grid"] = list(model.dit.visual_grid)
+    m = model.recipe.model
+    if model.embedded_context:
+        info["context"] = {"image": m.dit.image_tokens, "text": m.dit.text_len,
+                           "total": m.dit.image_tokens + m.dit.text_len}
+    else:
+        info["context"] = {"image": CLIP_TOKENS, "text": m.dit.text_len, "total": CLIP_TOKENS + m.dit.text_len}
+    info["noisy"] = layout.n_noisy
+    info["tokens_per_latent_frame"] = math.prod(model.dit.visual_grid[1:])
+    return info
