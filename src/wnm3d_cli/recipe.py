@@ -229,6 +229,114 @@ class GrpoConfig:
 
 
 @dataclass(frozen=True)
+class VisualRewardConfig:
+    """Base future-view quality and its degradation factor (paper Appendix A.5, Visual Reward)."""
+
+    height: int = 64  # evaluation resolution (scale 1 of the pyramid)
+    width: int = 128
+    scales: int = 4  # pyramid levels, 2x2 average pooling between them
+    w_ssim: float = 0.60
+    w_charb: float = 0.25
+    w_temp: float = 0.15
+    charb_eps: float = 1e-3
+    ssim_window: int = 11  # Gaussian SSIM window (Wang et al.); the paper does not state it
+    ssim_sigma: float = 1.5
+    ssim_k1: float = 0.01
+    ssim_k2: float = 0.03
+    invalid_out_of_range: float = 0.01  # D = 0 above this fraction of values outside [0, 1]
+    invalid_std: float = 0.01  # D = 0 below this mean per-frame RGB std
+    severe_cap: float = 0.10  # frozen video, prefix copying
+    frozen_gt_motion: float = 0.01
+    frozen_abs: float = 0.002
+    frozen_rel: float = 0.10
+    copy_gt_change: float = 0.02
+    copy_error: float = 0.01
+    mild_cap: float = 0.25  # low contrast, exposure, saturation, flicker, excessive motion
+    low_std: float = 0.03
+    intensity_range: tuple[float, float] = (0.03, 0.97)
+    saturation_levels: tuple[float, float] = (0.02, 0.98)
+    saturation_fraction: float = 0.85
+    flicker_abs: float = 0.08
+    flicker_rel: float = 3.0
+    motion_abs: float = 0.12
+    motion_rel: float = 3.0
+
+
+@dataclass(frozen=True)
+class FlowRewardConfig:
+    """Flow-action consistency bonus and its ridge calibration (Appendix A.5, Table visual-reward)."""
+
+    weight: float = 0.05  # lambda_flow
+    delta_action_m: float = 0.05  # delta_a
+    delta_flow_m: float = 0.01  # delta_f
+    stationary_px: float = 0.10  # delta_stat
+    height: int = 64
+    width: int = 128
+    grid: tuple[int, int] = (4, 6)
+    percentiles: tuple[float, ...] = (50.0, 75.0, 90.0)
+    dis_preset: Literal["ultrafast", "fast", "medium"] = "medium"
+    fb_abs_px: float = 1.0  # forward-backward tolerance 1.0 + 0.05 |f|
+    fb_rel: float = 0.05
+    texture_scale: float = 8.0  # C_tex = clip(mean Sobel magnitude / 8, 0, 1)
+    ridge_alpha: float = 10.0
+    l2_normalize: bool = True  # the reference code L2-normalises the descriptor before standardising
+    calib_train: int = 480
+    calib_val: int = 120
+    calib_seed: int = 0
+
+
+@dataclass(frozen=True)
+class NavigationRewardConfig:
+    """Chunk-wise navigation reward (Appendix A.5, Table navigation-reward)."""
+
+    w_progress: float = 0.70
+    w_length: float = 0.15
+    w_goal: float = 0.15
+    w_entry: float = 0.15
+    w_collision: float = 0.40
+    w_route: float = 0.35
+    w_backward: float = 0.30
+    w_yaw_path: float = 0.12
+    w_yaw_rate: float = 0.04
+    w_yaw_gross: float = 0.08
+    delta_l: float = 0.50
+    gamma_l: float = 0.50
+    beta_l: float = 0.10
+    tau_g: float = 0.75
+    route_free_m: float = 0.75
+    route_scale_m: float = 1.50
+    min_step_m: float = 0.03  # steps shorter than this skip the backward and yaw terms
+    yaw_deadzone_deg: float = 15.0
+    collision_dilation_px: int = 2  # hard-collision diagnostic scale
+    clearance_dilation_px: int = 6  # soft-clearance diagnostic scale
+
+
+@dataclass(frozen=True)
+class StoppingRewardConfig:
+    """Potential-well stopping reward (Appendix A.5, Table stopping-reward)."""
+
+    goal_radius_m: float = 1.5  # r_g, also the goal region of the navigation entry bonus
+    w_yaw: float = 0.18
+    yaw_deadband: float = 0.02
+    yaw_scale: float = 0.25
+    w_potential: float = 0.60
+    w_energy: float = 0.20
+    r_success: float = 0.15
+    r_fail: float = -0.50
+    w_exit: float = 1.0
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """Stage-III reward streams (paper Appendix A.5)."""
+
+    visual: VisualRewardConfig = field(default_factory=VisualRewardConfig)
+    flow: FlowRewardConfig = field(default_factory=FlowRewardConfig)
+    navigation: NavigationRewardConfig = field(default_factory=NavigationRewardConfig)
+    stopping: StoppingRewardConfig = field(default_factory=StoppingRewardConfig)
+
+
+@dataclass(frozen=True)
 class Recipe:
     """A whole run's configuration."""
 
@@ -241,6 +349,7 @@ class Recipe:
     flow: FlowConfig = field(default_factory=FlowConfig)
     sft: SftConfig = field(default_factory=SftConfig)
     grpo: GrpoConfig = field(default_factory=GrpoConfig)
+    rewards: RewardConfig = field(default_factory=RewardConfig)
 
     def to_dict(self) -> dict[str, Any]:
         return _to_plain(self)
