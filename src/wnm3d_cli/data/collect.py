@@ -71,15 +71,21 @@ def execute(plan: CollectPlan, produce: Callable[[ShardJob], dict[str, pa.Table]
     run_jobs(produce, plan.folder, plan.jobs, workers, on_done)
 
 
-def finalize(plan: CollectPlan, image: dict[str, Any]) -> dict[str, Any] | None:
-    """Write meta/stats.json then meta/info.json once every shard exists; None while some are missing."""
+def finalize(plan: CollectPlan, image: dict[str, Any],
+             stats: Callable[[Path, list[dict]], dict] | None = None,
+             extra_info: dict[str, Any] | None = None) -> dict[str, Any] | None:
+    """Write meta/stats.json then meta/info.json once every shard exists; None while some are missing.
+
+    `stats(folder, shards)` replaces the default statistics (those of the stored trajectories):
+    a DAgger dataset carries its policy's own, so its lineage keeps one normalisation.
+    """
     folder, manifest = plan.folder, plan.manifest
     ranges = manifest["shards"]
     if plan.already_finished:
         return None
     if not all_complete(folder, ranges):
         return None
-    shards, episodes, frames = [], 0, 0
+    shards, episodes, frames, chunks = [], 0, 0, None
     for i, (a, b) in enumerate(ranges):
         ep_path = folder / "episodes" / shard_name(i)
         n_ep = read_parquet(ep_path, columns=["episode_index"]).num_rows
@@ -89,9 +95,18 @@ def finalize(plan: CollectPlan, image: dict[str, Any]) -> dict[str, Any] | None:
         shards.append({"index": i, "tasks": [a, b], "episodes": n_ep, "frames": n_fr, "bytes": size})
         episodes += n_ep
         frames += n_fr
-    stats = compute_stats(folder, shards, manifest["horizon"], manifest["action_scale"])
-    atomic_write_json(folder / "meta" / "stats.json", stats)
-    info = info_for(manifest, {"episodes": episodes, "frames": frames}, image, shards)
+        ch_path = folder / "chunks" / shard_name(i)
+        if ch_path.exists():
+            shards[-1]["chunks"] = read_parquet(ch_path, columns=["episode_index"]).num_rows
+            chunks = (chunks or 0) + shards[-1]["chunks"]
+    if stats is None:
+        content = compute_stats(folder, shards, manifest["horizon"], manifest["action_scale"])
+    else:
+        content = stats(folder, shards)
+    atomic_write_json(folder / "meta" / "stats.json", content)
+    counts = {"episodes": episodes, "frames": frames, **({} if chunks is None else {"chunks": chunks})}
+    info = info_for(manifest, counts, image, shards)
+    info.update(extra_info or {})
     info["action_scale"] = manifest["action_scale"]
     info["horizon"] = manifest["horizon"]
     atomic_write_json(folder / "meta" / "info.json", info)

@@ -21,6 +21,9 @@ from ..io import atomic_path, remove_stale_temporaries
 from .format import TABLES, shard_name
 
 COMMIT_TABLE = "episodes"
+# Rows per Parquet row group where a table is read row by row: a chunk row carries 32 encoded
+# frames, and a reader decodes a whole row group to reach one row (other tables: one group).
+ROW_GROUP_ROWS = {"chunks": 8}
 
 
 @dataclass(frozen=True)
@@ -30,8 +33,9 @@ class ShardJob:
     stop: int
 
 
-def write_table(path: Path, table: pa.Table) -> None:
-    """Deterministic Parquet bytes: fixed compression, no wall-clock metadata, one row group per table."""
+def write_table(path: Path, table: pa.Table, row_group_size: int | None = None) -> None:
+    """Deterministic Parquet bytes: fixed compression, no wall-clock metadata, one row group per table
+    unless `row_group_size` says otherwise."""
     with atomic_path(path) as tmp:
         pq.write_table(
             table,
@@ -40,7 +44,7 @@ def write_table(path: Path, table: pa.Table) -> None:
             compression_level=3,
             use_dictionary=["scene_id", "map_hash", "instruction", "episode_id"],
             write_statistics=True,
-            row_group_size=max(1, table.num_rows),
+            row_group_size=max(1, row_group_size or table.num_rows),
             store_schema=True,
         )
 
@@ -53,7 +57,7 @@ def write_shard(folder: Path, index: int, tables: dict[str, pa.Table]) -> None:
     for name in sorted(tables, key=lambda n: n == COMMIT_TABLE):
         if name not in TABLES:
             raise ValueError(f"unknown shard table {name!r}")
-        write_table(folder / name / shard_name(index), tables[name])
+        write_table(folder / name / shard_name(index), tables[name], ROW_GROUP_ROWS.get(name))
 
 
 def clean(folder: Path) -> None:

@@ -1,0 +1,75 @@
+"""`wnm3d dagger-collect`: policy-visited states labelled by the expert (Stage-II data, Stage-III records)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from ..errors import UserError
+from ..recipe import load_recipe
+from ._common import console, distributed_selection, progress
+
+
+def dagger_collect(
+    out: Path = typer.Option(..., "--out", help="Dataset folder to create or resume."),
+    policy: Optional[Path] = typer.Option(None, "--policy", help="Checkpoint of the policy to roll out (Stage I or II)."),
+    agent: Optional[str] = typer.Option(None, "--agent", help="Roll out a built-in agent instead: oracle, random, forward."),
+    recipe: str = typer.Option("smoke", "--recipe", help="Recipe file or bundled name (smoke, cpu, paper)."),
+    variant: Optional[str] = typer.Option(None, "--variant", help="Model variant (3d or 2d) to override the recipe's."),
+    tasks: Optional[int] = typer.Option(None, "--tasks", help="Number of training tasks (default: the recipe's data.tasks)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the policy's inference randomness."),
+    workers: int = typer.Option(1, "--workers", help="Worker processes; the content does not depend on it."),
+    batch_size: int = typer.Option(8, "--batch-size", help="Tasks rolled out together (one policy call per round)."),
+    device: Optional[str] = typer.Option(None, "--device", help="Torch device of --policy (default: cuda if present, else cpu)."),
+    shard_index: Optional[int] = typer.Option(None, "--shard-index", help="This machine's shard set (with --num-shards)."),
+    num_shards: Optional[int] = typer.Option(None, "--num-shards", help="How many machines split the shards."),
+) -> None:
+    """Roll a policy out on the training tasks and label every visited state with the A* expert's
+    corrective actions and the simulator's rendering of them."""
+    from ..data.collect import ShardSelection, execute, finalize, plan_collection
+    from ..data.dagger import KIND, DaggerProducer, image_info, policy_stats, resolve_policy
+
+    r = load_recipe(recipe, variant)
+    n = r.data.tasks if tasks is None else tasks
+    index, count = distributed_selection(shard_index, num_shards)
+    selection = ShardSelection(index, count)
+    if batch_size < 1:
+        raise UserError(f"--batch-size must be at least 1, got {batch_size}")
+    source = resolve_policy(policy, agent, r)  # writes nothing; plan_collection checks --tasks and --out
+    extra = {"policy": source.identity(), "seed": seed, "history": r.model.history,
+             "goal_radius_m": r.rewards.stopping.goal_radius_m}
+    if source.kind == "checkpoint":  # batched matmuls round differently: a resumed run must batch alike
+        from ..rollout.policy import policy_device
+
+        extra["batch_size"] = batch_size
+        device = device or policy_device(index)
+    plan = plan_collection(out, KIND, r, n, selection, extra=extra)
+    if plan.already_finished:
+        console.print(f"{out}: dataset already complete ({n} tasks); nothing to do")
+        return
+    todo = sum(job.stop - job.start for job in plan.jobs)
+    with progress() as bar:
+        who = source.name if source.kind == "agent" else "/".join(Path(source.name).parts[-2:])
+        task = bar.add_task(f"dagger-collect ({who})", total=todo)
+        execute(plan, DaggerProducer(r, source, seed, batch_size, device), workers,
+                on_done=lambda job: bar.advance(task, job.stop - job.start))
+    m = r.model
+    info = finalize(plan, image_info(r), stats=policy_stats(source, m.action_scale, m.blocks * m.actions_per_block),
+                    extra_info={"policy": source.identity(), "seed": seed})
+    if info is None:
+        console.print(f"{out}: this process's shards are complete; waiting for the other shard sets")
+        return
+    counts = info["counts"]
+    size = sum(s["bytes"] for s in info["shards"])
+    chunks = counts.get("chunks", 0)
+    console.print(
+        f"{out}: {chunks} chunks from {counts['episodes']} tasks ({chunks / max(counts['episodes'], 1):.1f} chunks/task), "
+        f"{counts['frames']} rollout frames, {size / 1e6:.1f} MB ({size / max(chunks, 1) / 1e3:.1f} kB/chunk)",
+        soft_wrap=True,
+    )
+
+
+def register(app: typer.Typer) -> None:
+    app.command("dagger-collect")(dagger_collect)
