@@ -53,6 +53,9 @@ class DatasetReader:
                     continue
                 try:
                     rows = pq.read_metadata(path).num_rows
+                    expected = {"episodes": schema.EPISODES, "frames": schema.FRAMES}.get(table)
+                    if expected is not None:
+                        check_schema(pq.read_schema(path).empty_table(), expected, path)
                 except FileNotFoundError:
                     raise UserError(f"missing shard {path}") from None
                 except (pa.ArrowInvalid, OSError) as exc:
@@ -90,12 +93,12 @@ class DatasetReader:
                 out[int(eps[s])] = (shard["index"], int(s), int(c))
         return out
 
-    @functools.lru_cache(maxsize=8)
-    def _frames_table(self, shard_index: int) -> pa.Table:
+    @functools.lru_cache(maxsize=24)
+    def _frames_column(self, shard_index: int, name: str) -> pa.ChunkedArray:
+        """One column of a frames shard (images, depth and poses are read only when asked for)."""
         path = self.folder / "frames" / shard_name(shard_index)
-        table = read_parquet(path)
-        check_schema(table, schema.FRAMES, path)
-        return table
+        table = read_parquet(path, columns=[name])
+        return table.column(name)
 
     def __len__(self) -> int:
         return self.episodes.num_rows
@@ -109,35 +112,33 @@ class DatasetReader:
             raise UserError(f"{self.folder} has no episode {episode_index}")
         return {name: self.episodes.column(name)[row].as_py() for name in self.episodes.schema.names}
 
-    def _frame_rows(self, episode_index: int) -> tuple[pa.Table, int, int]:
+    def _frame_rows(self, episode_index: int, column: str) -> tuple[pa.ChunkedArray, int, int]:
         try:
             shard, first, count = self._frame_index[int(episode_index)]
         except KeyError:
             raise UserError(f"{self.folder} has no frames for episode {episode_index}") from None
-        return self._frames_table(shard), first, count
+        return self._frames_column(shard, column), first, count
 
     def poses(self, episode_index: int) -> np.ndarray:
-        table, first, count = self._frame_rows(episode_index)
-        flat = table.column("pose").slice(first, count).combine_chunks().flatten().to_numpy()
+        column, first, count = self._frame_rows(episode_index, "pose")
+        flat = column.slice(first, count).combine_chunks().flatten().to_numpy()
         return flat.reshape(count, 3).astype(np.float64)
 
     def rgb(self, episode_index: int, frame_indices) -> np.ndarray:
         """Decoded RGB frames (len(frame_indices), H, W, 3); repeated indices are decoded once."""
-        table, first, count = self._frame_rows(episode_index)
+        column, first, count = self._frame_rows(episode_index, "image")
         frame_indices = np.asarray(frame_indices, dtype=np.int64)
         if frame_indices.size and (frame_indices.min() < 0 or frame_indices.max() >= count):
             raise IndexError(f"frame index out of range for episode {episode_index} ({count} frames)")
-        column = table.column("image")
-        unique, inverse = np.unique(frame_indices, return_inverse=True)
-        decoded = np.stack([decode_rgb(column[first + int(j)].as_py()) for j in unique]) if len(unique) else None
-        if decoded is None:
+        if frame_indices.size == 0:
             h, w = self.info["image"]["height"], self.info["image"]["width"]
             return np.zeros((0, h, w, 3), np.uint8)
+        unique, inverse = np.unique(frame_indices, return_inverse=True)
+        decoded = np.stack([decode_rgb(column[first + int(j)].as_py()) for j in unique])
         return decoded[inverse]
 
     def depth(self, episode_index: int, frame_indices) -> np.ndarray:
-        table, first, _ = self._frame_rows(episode_index)
-        column = table.column("depth")
+        column, first, _ = self._frame_rows(episode_index, "depth")
         shape = (self.info["image"]["height"], self.info["image"]["width"])
         return np.stack([decode_depth(column[first + int(j)].as_py(), shape) for j in frame_indices])
 
