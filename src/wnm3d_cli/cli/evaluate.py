@@ -1,4 +1,4 @@
-"""`wnm3d evaluate`: closed-loop evaluation of an agent on an official split."""
+"""`wnm3d evaluate`: closed-loop evaluation of an agent or a trained policy on an official split."""
 
 from __future__ import annotations
 
@@ -9,32 +9,68 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
+from ..errors import UserError
 from ..recipe import load_recipe
-from ..rollout.agents import AGENTS
-from ..rollout.evaluation import EPISODES_FILE, METRICS_FILE, evaluate as run_evaluation, plan_evaluation
+from ..rollout.agents import AGENTS, POLICY_AGENT
+from ..rollout.evaluation import (
+    DEFAULT_BATCH, EPISODES_FILE, METRICS_FILE, PLOTS_DIR, evaluate as run_evaluation, plan_evaluation,
+)
+from ._common import distributed_selection
+
+DEFAULT_PLOTS = 8  # with --policy
 
 
 def evaluate(
-    agent: str = typer.Option(..., "--agent", help=f"Agent to evaluate: {', '.join(AGENTS)}."),
+    agent: Optional[str] = typer.Option(None, "--agent", help=f"Built-in agent to evaluate: {', '.join(AGENTS)}."),
+    policy: Optional[str] = typer.Option(
+        None, "--policy", help="Checkpoint folder of a trained policy (its recipe is used unless --recipe)."
+    ),
     split: str = typer.Option("seen", "--split", help="Official split: seen or unseen."),
     seed: Optional[int] = typer.Option(None, "--seed", help="Inference seed (default: the recipe's eval.seed, 1140)."),
     episodes: Optional[int] = typer.Option(
         None, "--episodes", help="Evaluate the first N episodes of the split (default: the recipe's count)."
     ),
-    recipe: str = typer.Option("smoke", "--recipe", help="Recipe file or bundled name."),
-    out: str = typer.Option(..., "--out", help="Results folder: episodes.jsonl, metrics.json (resumes)."),
-    shard_index: int = typer.Option(0, "--shard-index", help="This worker's shard (episodes i with i % num_shards == index)."),
-    num_shards: int = typer.Option(1, "--num-shards", help="Number of workers sharing --out."),
+    recipe: Optional[str] = typer.Option(
+        None, "--recipe", help="Recipe file or bundled name (default: smoke; with --policy, the checkpoint's)."
+    ),
+    variant: Optional[str] = typer.Option(None, "--variant", help="3d or 2d; with --policy it must be the checkpoint's."),
+    out: str = typer.Option(..., "--out", help="Results folder: episodes.jsonl, metrics.json, plots/ (resumes)."),
+    shard_index: Optional[int] = typer.Option(
+        None, "--shard-index", help="This worker's shard (episodes i with i % num_shards == index; default: torchrun's RANK)."
+    ),
+    num_shards: Optional[int] = typer.Option(
+        None, "--num-shards", help="Number of workers sharing --out (default: torchrun's WORLD_SIZE, else 1)."
+    ),
+    batch_size: int = typer.Option(DEFAULT_BATCH, "--batch-size", help="Episodes stepped together (one policy call each round)."),
+    plots: Optional[int] = typer.Option(
+        None, "--plots", help=f"Episodes drawn on the occupancy map in plots/ (default: {DEFAULT_PLOTS} with --policy, else 0)."
+    ),
+    video: bool = typer.Option(False, "--video", help="MP4s of the plotted episodes: egocentric view beside the predicted future."),
+    device: Optional[str] = typer.Option(None, "--device", help="Torch device of the policy (default: cuda:<rank> if CUDA, else cpu)."),
 ) -> None:
     """Run an agent closed loop on the frozen episodes and report TL, NE, OS, SR and SPL."""
-    resolved = load_recipe(recipe)
+    if (agent is None) == (policy is None):
+        raise UserError("give exactly one of --agent NAME or --policy CKPT")
+    shard_index, num_shards = distributed_selection(shard_index, num_shards)
+    spec = None
+    if policy is not None:
+        from ..rollout.policy import inspect_policy, policy_device
+
+        spec = inspect_policy(policy, load_recipe(recipe) if recipe is not None else None, variant)
+        resolved, name = spec.recipe, POLICY_AGENT
+        device = device or policy_device(shard_index)
+    else:
+        resolved, name = load_recipe(recipe or "smoke", variant), agent
     plan = plan_evaluation(
-        out, agent, split, resolved.eval.seed if seed is None else seed, resolved,
-        episodes=episodes, shard_index=shard_index, num_shards=num_shards,
+        out, name, split, resolved.eval.seed if seed is None else seed, resolved,
+        episodes=episodes, shard_index=shard_index, num_shards=num_shards, policy=spec, batch_size=batch_size,
+        plots=(DEFAULT_PLOTS if spec is not None else 0) if plots is None else plots, video=video, device=device,
     )
+    label = (f"policy {spec.path.parent.name}/{spec.path.name} (step {spec.config.get('step')})"
+             if spec is not None else name)
     err = Console(stderr=True)
     with Progress(
-        TextColumn(f"[bold]{agent}[/] on {split}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+        TextColumn(f"[bold]{label}[/] on {split}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
         TimeRemainingColumn(), console=err, transient=False,
     ) as progress:
         task = progress.add_task("episodes", total=len(plan.mine()))
@@ -46,6 +82,15 @@ def evaluate(
         result = run_evaluation(plan, on_episode=advance)
         progress.update(task, completed=len(plan.mine()))
     console = Console()
+    if result.stats is not None and result.ran:
+        s = result.stats
+        console.print(
+            f"{s['episodes']} episodes, {s['replanning_steps']} replanning steps in {s['wall_s']:.1f} s: "
+            f"{s['episodes_per_minute']:.2f} episodes/min; model {100 * s['model_share']:.0f}% and simulator "
+            f"{100 * s['simulator_share']:.0f}% of the wall time"
+        )
+    for path in result.videos:
+        console.print(f"wrote {path}")
     if result.metrics is None:
         console.print(
             f"shard {shard_index}/{num_shards} done: {result.logged} of {result.requested} episodes logged in "
@@ -53,13 +98,15 @@ def evaluate(
         )
         return
     m = result.metrics
-    table = Table(title=f"{agent} on {split} (seed {plan.seed}, recipe {resolved.name}, {m['episodes']} episodes)")
+    table = Table(title=f"{label} on {split} (seed {plan.seed}, recipe {resolved.name}, {m['episodes']} episodes)")
     for col in ("TL (m)", "NE (m)", "OS (%)", "SR (%)", "SPL (%)"):
         table.add_column(col, justify="right")
     table.add_row(_fmt(m["TL"]), _fmt(m["NE"]), _fmt(m["OS"], 100), _fmt(m["SR"], 100), _fmt(m["SPL"], 100))
     console.print(table)
     if m.get("note"):
         console.print(f"note: {m['note']}")
+    if result.plots:
+        console.print(f"wrote {len(result.plots)} plots in {plan.out / PLOTS_DIR}")
     console.print(f"wrote {plan.out / METRICS_FILE}")
 
 

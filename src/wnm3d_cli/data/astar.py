@@ -8,6 +8,7 @@ loader derives them from the stored poses at whichever replanning time it sample
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,7 +35,6 @@ class AstarProducer:
     def __call__(self, job: ShardJob) -> dict[str, pa.Table]:
         recipe = self.recipe
         camera = Camera.from_recipe(recipe.sim)
-        renderers: dict[str, Renderer] = {}
         episodes: dict[str, list] = {f.name: [] for f in schema.EPISODES}
         frames: dict[str, list] = {f.name: [] for f in schema.FRAMES}
         for task_id in range(job.start, job.stop):
@@ -42,10 +42,7 @@ class AstarProducer:
             scene = load_scene(task.scene_id)
             plan = task.plan(recipe.expert)
             poses = np.column_stack([plan.points, plan.headings])
-            renderer = renderers.get(scene.scene_id)
-            if renderer is None:
-                renderer = renderers[scene.scene_id] = Renderer(scene, camera)
-            out = renderer.render(poses)
+            out = _renderer(scene.scene_id, camera).render(poses)
             episodes["episode_index"].append(task_id)
             episodes["episode_id"].append(task.episode_id)
             episodes["scene_id"].append(scene.scene_id)
@@ -67,6 +64,12 @@ class AstarProducer:
             "episodes": pa.Table.from_pydict(episodes, schema=schema.episodes_schema(KIND)),
             "frames": pa.Table.from_pydict(frames, schema=schema.frames_schema(KIND)),
         }
+
+
+@functools.lru_cache(maxsize=256)
+def _renderer(scene_id: str, camera: Camera) -> Renderer:
+    """One renderer (texture tables) per scene and camera for the life of a worker process."""
+    return Renderer(load_scene(scene_id), camera)
 
 
 def image_info(recipe: Recipe) -> dict:

@@ -1,7 +1,7 @@
 """Built-in agents: the privileged expert (an upper bound) and two blind baselines (lower bounds).
 
 None of them reads frames, so evaluating them never renders. `build_agent` is the one place that
-turns an ``--agent`` name into an agent; a learned policy is added there.
+turns an ``--agent`` name into an agent, the learned policy (``--policy CKPT``) included.
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ from ..sim.scene import Scene
 from .harness import HORIZON, Observation
 
 AGENTS = ("oracle", "forward", "random")
+POLICY_AGENT = "policy"  # the learned policy: `--policy CKPT` rather than an --agent name
 
 
 class OracleAgent:
@@ -85,8 +86,20 @@ class RandomAgent:
         return actions
 
 
-def build_agent(name: str, recipe: Recipe):
-    """The agent an ``--agent`` name stands for, configured from the recipe."""
+def build_agent(name: str, recipe: Recipe, *, policy=None, seed: int | None = None, device=None,
+                record: tuple[str, ...] = ()):
+    """The agent an ``--agent`` name stands for, configured from the recipe.
+
+    ``"policy"`` is the world-action model of ``policy`` (a checked
+    :class:`~wnm3d_cli.rollout.policy.PolicySpec`), sampling with inference ``seed`` (default: the
+    recipe's ``eval.seed``) on ``device``, keeping the plans of the ``record`` episode ids (videos).
+    """
+    if name == POLICY_AGENT:
+        if policy is None:
+            raise UserError("the policy agent needs a checkpoint (--policy CKPT)")
+        from .policy import load_policy_agent
+
+        return load_policy_agent(policy, recipe.eval.seed if seed is None else seed, device, record)
     if name == "oracle":
         return OracleAgent(recipe.expert, recipe.sim.agent_dilation_px)
     if name == "forward":

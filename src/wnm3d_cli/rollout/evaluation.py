@@ -5,7 +5,14 @@ hash), ``episodes.jsonl`` (one line per finished episode, appended under a file 
 shards can share the folder) and, once every requested episode is logged, ``metrics.json``.
 Metrics are always computed from the logged lines sorted by episode id, never from in-memory
 state, so a fresh run, a resumed run and any sharding give byte-identical ``metrics.json``.
-A folder that belongs to another configuration is refused rather than mixed.
+A folder that belongs to another configuration is refused rather than mixed; for a learned
+policy the configuration includes the checkpoint's identity (path, recipe hash, step, config digest).
+
+Episodes run through the batched runner (:mod:`~wnm3d_cli.rollout.batched`), so a policy plans
+``batch_size`` episodes per model call. With ``plots`` a sample of episodes is drawn on the
+occupancy map (``plots/``) once the request is complete, from the logged rows; with ``video`` the
+sampled episodes this call runs also get an MP4 of the egocentric view beside the predicted
+future (``videos/``).
 """
 
 from __future__ import annotations
@@ -17,18 +24,25 @@ import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import TYPE_CHECKING, Any, Callable, Iterator
 
 from ..errors import UserError
 from ..io import atomic_write_json, remove_stale_temporaries
 from ..recipe import Recipe
 from ..sim.episodes import SPLITS, Episode, official_split, split_checksum
 from ..sim.scene import BENCHMARK_VERSION, load_scene
-from .harness import EpisodeLog, episode_rng, run_episode
+from .batched import RunStats, run_batched
+from .harness import EpisodeLog
+
+if TYPE_CHECKING:
+    from .policy import PolicyAgent, PolicySpec
 
 RUN_FILE = "run.json"
 EPISODES_FILE = "episodes.jsonl"
 METRICS_FILE = "metrics.json"
+PLOTS_DIR = "plots"
+VIDEOS_DIR = "videos"
+DEFAULT_BATCH = 8
 
 
 @dataclass(frozen=True)
@@ -43,10 +57,15 @@ class EvalPlan:
     episodes: tuple[Episode, ...]  # the requested prefix of the split
     shard_index: int = 0
     num_shards: int = 1
+    policy: "PolicySpec | None" = None  # the checkpoint, when agent is the learned policy
+    batch_size: int = DEFAULT_BATCH  # episodes stepped together (one policy call per round)
+    plots: int = 0  # episodes drawn on the map once the request is complete
+    video: bool = False  # MP4s of the plotted episodes this call runs (policy only)
+    device: str | None = None  # the policy's torch device (default: CUDA if present, else CPU)
 
     @property
     def key(self) -> dict[str, Any]:
-        return {
+        key = {
             "benchmark": BENCHMARK_VERSION,
             "agent": self.agent,
             "split": self.split,
@@ -55,6 +74,9 @@ class EvalPlan:
             "recipe": self.recipe.name,
             "recipe_hash": self.recipe.hash,
         }
+        if self.policy is not None:
+            key["policy"] = self.policy.identity
+        return key
 
     @property
     def run_id(self) -> str:
@@ -64,6 +86,12 @@ class EvalPlan:
         """This shard's episodes: a stride over the split prefix."""
         return [ep for i, ep in enumerate(self.episodes) if i % self.num_shards == self.shard_index]
 
+    def sample(self) -> list[str]:
+        """The ids of the episodes that are plotted (and filmed): spread over the whole request."""
+        from ..report.trajectories import sample_episodes
+
+        return sample_episodes([ep.episode_id for ep in self.episodes], self.plots)
+
 
 @dataclass(frozen=True)
 class EvalResult:
@@ -71,17 +99,41 @@ class EvalResult:
     requested: int
     ran: int  # episodes this call evaluated
     metrics: dict[str, Any] | None  # None until every requested episode is logged
+    stats: dict[str, Any] | None = None  # RunStats.summary() of this call's episodes
+    plots: tuple[Path, ...] = ()
+    videos: tuple[Path, ...] = ()
 
 
 def plan_evaluation(out: str | Path, agent: str, split: str, seed: int, recipe: Recipe,
-                    episodes: int | None = None, shard_index: int = 0, num_shards: int = 1) -> EvalPlan:
-    """Check a request and the output folder; raises UserError (writing nothing) when either is bad."""
-    from .agents import AGENTS
+                    episodes: int | None = None, shard_index: int = 0, num_shards: int = 1, *,
+                    policy: "PolicySpec | None" = None, batch_size: int = DEFAULT_BATCH, plots: int = 0,
+                    video: bool = False, device: str | None = None) -> EvalPlan:
+    """Check a request and the output folder; raises UserError (writing nothing) when either is bad.
+
+    For the learned policy pass ``agent="policy"`` and the checked ``policy`` spec
+    (:func:`~wnm3d_cli.rollout.policy.inspect_policy`); ``recipe`` is then ``policy.recipe``.
+    """
+    from .agents import AGENTS, POLICY_AGENT
 
     if split not in SPLITS:
         raise UserError(f"unknown split {split!r}; expected one of {', '.join(SPLITS)}")
-    if agent not in AGENTS:
+    if agent == POLICY_AGENT:
+        if policy is None:
+            raise UserError("the policy agent needs a checkpoint (--policy CKPT)")
+    elif agent not in AGENTS:
         raise UserError(f"unknown agent {agent!r}; expected one of {', '.join(AGENTS)}")
+    elif policy is not None:
+        raise UserError("--policy and --agent exclude each other")
+    if policy is not None and recipe.hash != policy.recipe.hash:
+        raise ValueError("evaluate a policy under its own spec's recipe (policy.recipe)")
+    if batch_size < 1:
+        raise UserError(f"--batch-size must be at least 1, got {batch_size}")
+    if plots < 0:
+        raise UserError(f"--plots must be at least 0, got {plots}")
+    if video and policy is None:
+        raise UserError("--video needs a learned policy (--policy CKPT): only it predicts future frames")
+    if video and plots == 0:
+        raise UserError("--video films the plotted episodes; give --plots N with N > 0")
     available = official_split(split)
     if episodes is None:
         episodes = recipe.eval.seen_episodes if split == "seen" else recipe.eval.unseen_episodes
@@ -93,7 +145,8 @@ def plan_evaluation(out: str | Path, agent: str, split: str, seed: int, recipe: 
         raise UserError(f"--num-shards must be at least 1, got {num_shards}")
     if not 0 <= shard_index < num_shards:
         raise UserError(f"--shard-index must be in [0, {num_shards}), got {shard_index}")
-    plan = EvalPlan(Path(out), agent, split, seed, recipe, tuple(available[:episodes]), shard_index, num_shards)
+    plan = EvalPlan(Path(out), agent, split, seed, recipe, tuple(available[:episodes]), shard_index, num_shards,
+                    policy, batch_size, plots, video, device)
     _check_folder(plan)
     return plan
 
@@ -177,13 +230,49 @@ def aggregate_rows(rows: list[dict[str, Any]]) -> dict[str, Any]:
     return metrics.aggregate(ordered)
 
 
+def _agent_source(plan: EvalPlan, todo: list[Episode]):
+    """(agent_for, shared policy agent or None) for this call's episodes; loads weights, writes nothing."""
+    from .agents import POLICY_AGENT, build_agent
+
+    if plan.agent != POLICY_AGENT:
+        return (lambda episode: build_agent(plan.agent, plan.recipe)), None
+    filmed = tuple(sorted(set(plan.sample()) & {ep.episode_id for ep in todo})) if plan.video else ()
+    shared = build_agent(POLICY_AGENT, plan.recipe, policy=plan.policy, seed=plan.seed, device=plan.device,
+                         record=filmed)
+    return (lambda episode: shared), shared
+
+
+def _write_video(plan: EvalPlan, agent: "PolicyAgent", log: EpisodeLog) -> Path | None:
+    from ..report.trajectories import episode_video_frames, write_mp4
+    from ..sim.render import Camera, Renderer
+
+    records = agent.take_records(log.episode_id)
+    if not records:
+        return None
+    observed = Renderer(load_scene(log.scene_id), Camera.from_recipe(plan.recipe.sim)).render(log.trajectory).rgb
+    plans = [(r.replan, r.t, agent.policy.decode_video(r.plan.latents)) for r in records]
+    return write_mp4(plan.out / VIDEOS_DIR / f"{log.episode_id}.mp4", episode_video_frames(observed, plans))
+
+
+def _write_plots(plan: EvalPlan, rows: dict[str, dict[str, Any]]) -> list[Path]:
+    from ..report.trajectories import write_episode_plots
+
+    by_id = {ep.episode_id: ep for ep in plan.episodes}
+    items = [(load_scene(by_id[i].scene_id), by_id[i], rows[i]) for i in plan.sample()]
+    return write_episode_plots(plan.out / PLOTS_DIR, items, plan.recipe)
+
+
 def evaluate(plan: EvalPlan, on_episode: Callable[[EpisodeLog, int, int], None] | None = None) -> EvalResult:
-    """Run this shard's missing episodes, then write metrics.json if the whole request is logged."""
-    from .agents import build_agent
+    """Run this shard's missing episodes, then write metrics.json (and the plots) if the whole
+    request is logged."""
+    done = read_log(plan.out, plan.run_id) if (plan.out / EPISODES_FILE).exists() else {}
+    todo = [ep for ep in plan.mine() if ep.episode_id not in done]
+    agent_for, shared = _agent_source(plan, todo) if todo else (None, None)  # before anything is written
 
     plan.out.mkdir(parents=True, exist_ok=True)
     if plan.num_shards == 1:  # with several shards a temporary may be another worker's, in flight
-        remove_stale_temporaries(plan.out)
+        for folder in (plan.out, plan.out / PLOTS_DIR, plan.out / VIDEOS_DIR):
+            remove_stale_temporaries(folder)
     run_file = plan.out / RUN_FILE
     if not run_file.exists():
         atomic_write_json(run_file, plan.key)
@@ -196,20 +285,27 @@ def evaluate(plan: EvalPlan, on_episode: Callable[[EpisodeLog, int, int], None] 
             stale.unlink(missing_ok=True)
     log_path = plan.out / EPISODES_FILE
     done = read_log(plan.out, plan.run_id)
-    todo = [ep for ep in plan.mine() if ep.episode_id not in done]
-    agent = build_agent(plan.agent, plan.recipe)
+    todo = [ep for ep in todo if ep.episode_id not in done]  # another shard may have logged some meanwhile
     wanted = {ep.episode_id for ep in plan.episodes}
     finished = sum(1 for ep in plan.mine() if ep.episode_id in done)
     total = len(plan.mine())
-    for ep in todo:
-        log = run_episode(load_scene(ep.scene_id), ep, agent, plan.recipe, episode_rng(plan.seed, ep.episode_id))
+    stats = RunStats()
+    videos: list[Path] = []
+    for log in run_batched(todo, agent_for, plan.recipe, plan.seed, batch_size=plan.batch_size, stats=stats):
+        if shared is not None and plan.video:
+            video = _write_video(plan, shared, log)
+            if video is not None:
+                videos.append(video)
         _append(log_path, {"run": plan.run_id, **log.to_row()})
         finished += 1
         if on_episode is not None:
             on_episode(log, finished, total)
-    rows = [r for k, r in read_log(plan.out, plan.run_id).items() if k in wanted]
-    metrics = None
-    if len(rows) == len(wanted):
-        metrics = aggregate_rows(rows)
+    logged = {k: r for k, r in read_log(plan.out, plan.run_id).items() if k in wanted}
+    metrics, plots = None, []
+    if len(logged) == len(wanted):
+        metrics = aggregate_rows(list(logged.values()))
         atomic_write_json(plan.out / METRICS_FILE, metrics)
-    return EvalResult(logged=len(rows), requested=len(wanted), ran=len(todo), metrics=metrics)
+        if plan.plots:
+            plots = _write_plots(plan, logged)
+    return EvalResult(logged=len(logged), requested=len(wanted), ran=len(todo), metrics=metrics,
+                      stats=stats.summary() if todo else None, plots=tuple(plots), videos=tuple(videos))

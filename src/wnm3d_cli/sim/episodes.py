@@ -117,7 +117,7 @@ def target_length(index: int) -> float:
     return lo + (hi - lo) * ((0.5 + index * _GOLDEN) % 1.0)
 
 
-@functools.lru_cache(maxsize=8)
+@functools.lru_cache(maxsize=256)
 def _candidates(scene_id: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Free cells (rows, cols) of the execution map inside rooms, and their goal-sampling weight."""
     scene = load_scene(scene_id)

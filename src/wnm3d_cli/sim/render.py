@@ -38,6 +38,13 @@ from ..errors import UserError
 from .scene import WALL_HEIGHT_M, Scene
 from .textures import KIND_FURNITURE, LEVELS, SKIRTING_M, TEXTURE_LOG2, scene_materials, texture_bank
 
+# Asking numba for its thread count launches its threading layer; the default picks OpenMP, which
+# loads a second libgomp beside torch's and slows torch's CPU ops several-fold for the rest of the
+# process (a policy rendering its own frames). Nothing here runs numba parallel loops, so the
+# built-in workqueue layer costs nothing. An explicit NUMBA_THREADING_LAYER still wins.
+if numba.config.THREADING_LAYER == "default":
+    numba.config.THREADING_LAYER = "workqueue"
+
 _SKIRTING_RGB = (222.0, 220.0, 214.0)
 # brightness of a vertical face by the direction its normal points: -x, +x, -y, +y
 _FACE_SHADE = np.array([0.80, 0.95, 0.87, 1.0], dtype=np.float64)
