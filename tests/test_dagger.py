@@ -352,7 +352,7 @@ def test_a_learned_policy_checkpoint_visits_the_states(tmp_path, recipe_file, mo
     monkeypatch.setattr(policy_module.WnmPolicy, "plan", plan)
 
     short = tmp_path / "short.toml"
-    short.write_text(recipe_file.read_text().replace("max_replans = 30", "max_replans = 2"))
+    short.write_text(recipe_file.read_text().replace("max_replans = 10", "max_replans = 2"))
     recipe = load_recipe(short)
     stats = {"q01": [-0.9, -0.8, -0.7], "q99": [1.0, 0.8, 0.7], "scale": 4.0, "width": 32}
     ckpt = save_checkpoint(tmp_path / "stage1" / "final", model_state=build_model(recipe, seed=0).state_dict(),

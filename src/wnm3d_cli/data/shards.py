@@ -9,6 +9,7 @@ moment and rerun gives the same bytes as an uninterrupted one, whatever `--worke
 from __future__ import annotations
 
 import multiprocessing
+import os
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
@@ -78,13 +79,20 @@ def pending_jobs(folder: Path, ranges: list[tuple[int, int]], mine: Callable[[in
     ]
 
 
-def _run_job(produce: Callable[[ShardJob], dict[str, pa.Table]], folder: Path, job: ShardJob, threads: int) -> ShardJob:
-    if threads:
-        import numba
-
-        numba.set_num_threads(threads)
+def _run_job(produce: Callable[[ShardJob], dict[str, pa.Table]], folder: Path, job: ShardJob) -> ShardJob:
     write_shard(folder, job.index, produce(job))
     return job
+
+
+def _single_threaded_worker() -> None:
+    """Pool workers share the machine's cores: one compute thread each, or OpenMP spin-waits thrash.
+
+    Runs first in a freshly spawned worker, before torch is imported, so the OpenMP setting holds.
+    """
+    os.environ["OMP_NUM_THREADS"] = "1"
+    import numba
+
+    numba.set_num_threads(1)
 
 
 def run_jobs(
@@ -98,11 +106,12 @@ def run_jobs(
     jobs = list(jobs)
     if workers <= 1 or len(jobs) <= 1:
         for job in jobs:
-            on_done(_run_job(produce, folder, job, 0))
+            on_done(_run_job(produce, folder, job))
         return
     ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx) as pool:
-        futures = [pool.submit(_run_job, produce, folder, job, 1) for job in jobs]
+    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx,
+                             initializer=_single_threaded_worker) as pool:
+        futures = [pool.submit(_run_job, produce, folder, job) for job in jobs]
         for future in as_completed(futures):
             on_done(future.result())
 
