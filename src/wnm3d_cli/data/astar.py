@@ -20,7 +20,7 @@ from ..sim.episodes import training_task
 from ..sim.render import Camera, Renderer
 from ..sim.scene import load_scene
 from . import schema
-from .images import encode_depth, encode_rgb
+from .images import encode_depth_batch, encode_rgb_batch
 from .shards import ShardJob
 
 KIND = "astar"
@@ -36,7 +36,7 @@ class AstarProducer:
         recipe = self.recipe
         camera = Camera.from_recipe(recipe.sim)
         episodes: dict[str, list] = {f.name: [] for f in schema.EPISODES}
-        frames: dict[str, list] = {f.name: [] for f in schema.FRAMES}
+        frame_episode, frame_index, frame_pose, images, depths = [], [], [], [], []
         for task_id in range(job.start, job.stop):
             task = training_task(task_id, recipe.data.task_seed)
             scene = load_scene(task.scene_id)
@@ -54,15 +54,25 @@ class AstarProducer:
             episodes["path_length_m"].append(float(plan.length_m))
             episodes["num_frames"].append(len(poses))
             episodes["route"].append(plan.points.tolist())
-            for j, pose in enumerate(poses):
-                frames["episode_index"].append(task_id)
-                frames["frame_index"].append(j)
-                frames["pose"].append(pose.tolist())
-                frames["image"].append(encode_rgb(out.rgb[j], recipe.data.image_format, recipe.data.jpeg_quality))
-                frames["depth"].append(encode_depth(out.depth[j]))
+            frame_episode.append(np.full(len(poses), task_id, dtype=np.int64))
+            frame_index.append(np.arange(len(poses), dtype=np.int32))
+            frame_pose.append(poses)
+            images.extend(encode_rgb_batch(out.rgb, recipe.data.image_format, recipe.data.jpeg_quality))
+            depths.extend(encode_depth_batch(out.depth))
+        pose_flat = pa.array(np.concatenate(frame_pose).reshape(-1), type=pa.float64())
+        frames = pa.Table.from_arrays(
+            [
+                pa.array(np.concatenate(frame_episode)),
+                pa.array(np.concatenate(frame_index)),
+                pa.FixedSizeListArray.from_arrays(pose_flat, 3),
+                pa.array(images, type=pa.binary()),
+                pa.array(depths, type=pa.binary()),
+            ],
+            schema=schema.frames_schema(KIND),
+        )
         return {
             "episodes": pa.Table.from_pydict(episodes, schema=schema.episodes_schema(KIND)),
-            "frames": pa.Table.from_pydict(frames, schema=schema.frames_schema(KIND)),
+            "frames": frames,
         }
 
 
