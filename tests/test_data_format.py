@@ -1,5 +1,6 @@
 """Dataset format guards: atomic shards, schema versions, foreign folders, truncated files."""
 
+import dataclasses
 import json
 
 import pyarrow as pa
@@ -70,7 +71,7 @@ def test_output_folder_guards(tmp_path):
         prepare_output(tmp_path / "a", manifest_for("astar", SMOKE, 41))
     with pytest.raises(UserError, match="kind"):
         prepare_output(tmp_path / "a", manifest_for("dagger", SMOKE, 40))
-    other = SMOKE.replace(sim=type(SMOKE.sim)(height=32, width=64))
+    other = dataclasses.replace(SMOKE, sim=type(SMOKE.sim)(height=32, width=64))
     with pytest.raises(UserError, match="another recipe .*sim.height"):
         prepare_output(tmp_path / "a", manifest_for("astar", other, 40))
     foreign = tmp_path / "b"

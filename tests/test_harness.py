@@ -38,7 +38,7 @@ EPISODE = Episode("seen-00000", "seen", "test-0001", (1.0, 2.5, 0.0), (7.0, 2.5)
 
 
 def _recipe(**eval_changes) -> Recipe:
-    return Recipe().replace(eval=dataclasses.replace(CFG, **eval_changes))
+    return dataclasses.replace(Recipe(), eval=dataclasses.replace(CFG, **eval_changes))
 
 
 def _never_render(poses):

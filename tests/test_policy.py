@@ -33,7 +33,8 @@ STATS_B = {"q01": [-0.2, -1.0, -0.3], "q99": [0.6, 0.2, 1.5], "scale": 4.0, "wid
 
 
 def _fast(recipe):
-    return recipe.replace(
+    return dataclasses.replace(
+        recipe,
         eval=dataclasses.replace(recipe.eval, max_replans=2),
         flow=dataclasses.replace(recipe.flow, sample_steps=2),
         grpo=dataclasses.replace(recipe.grpo, strata=((0,), (1,), (0,), (1,))),

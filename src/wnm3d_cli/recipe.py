@@ -363,16 +363,13 @@ class Recipe:
         canonical = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(canonical.encode()).hexdigest()[:16]
 
-    def replace(self, **changes: Any) -> "Recipe":
-        return dataclasses.replace(self, **changes)
-
     def with_variant(self, variant: str | None) -> "Recipe":
         """The same recipe with `model.variant` set (the CLI's ``--variant``)."""
         if variant is None or variant == self.model.variant:
             return self
         if variant not in ("3d", "2d"):
             raise UserError(f"--variant must be '3d' or '2d', got {variant!r}")
-        return self.replace(model=dataclasses.replace(self.model, variant=variant))
+        return dataclasses.replace(self, model=dataclasses.replace(self.model, variant=variant))
 
 
 def _to_plain(value: Any) -> Any:

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
@@ -91,7 +90,3 @@ def image_info(recipe: Recipe) -> dict:
         "hfov_deg": recipe.sim.hfov_deg,
         "depth": "uint16-le-mm",
     }
-
-
-def output_layout(folder: Path) -> list[Path]:
-    return [folder / "meta", folder / "episodes", folder / "frames"]

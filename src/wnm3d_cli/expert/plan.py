@@ -21,7 +21,7 @@ import numpy as np
 
 from ..errors import UserError
 from ..recipe import ExpertConfig
-from ..sim.geometry import wrap_angle
+from ..sim.geometry import wrap_angle, world_cell
 from ..sim.motion import segments_free
 from ..sim.scene import AGENT_DILATION_PX, Scene
 from .astar import astar
@@ -69,7 +69,7 @@ class ExpertPlan:
 
 
 def _cell(xy: np.ndarray, res: float) -> tuple[int, int]:
-    return int(math.floor(xy[1] / res)), int(math.floor(xy[0] / res))
+    return world_cell(float(xy[0]), float(xy[1]), res)
 
 
 def _inside(grid: np.ndarray, rc: tuple[int, int]) -> bool:

@@ -8,6 +8,8 @@ Occupancy maps: pixel (row, col) covers world x in [col*res, (col+1)*res) and y 
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -20,6 +22,11 @@ def world_to_pixel(xy, resolution: float) -> np.ndarray:
     """World (..., 2) x/y in metres -> integer (..., 2) row/col pixel indices."""
     xy = np.asarray(xy, dtype=np.float64)
     return np.stack([np.floor(xy[..., 1] / resolution), np.floor(xy[..., 0] / resolution)], axis=-1).astype(np.int64)
+
+
+def world_cell(x: float, y: float, resolution: float) -> tuple[int, int]:
+    """The (row, col) of one world point, as plain ints (the scalar form of `world_to_pixel`)."""
+    return int(math.floor(y / resolution)), int(math.floor(x / resolution))
 
 
 def pixel_to_world(rc, resolution: float) -> np.ndarray:

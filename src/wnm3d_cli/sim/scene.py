@@ -17,6 +17,7 @@ import numpy as np
 from scipy import ndimage
 
 from ..errors import UserError
+from .geometry import world_cell
 
 BENCHMARK_VERSION = "homes-v1"
 SCENE_SETS = {"seen": 120, "unseen": 40}
@@ -142,14 +143,18 @@ class Scene:
             cache[pixels] = grown
         return cache[pixels]
 
+    def cell(self, x: float, y: float) -> tuple[int, int]:
+        """The (row, col) raster cell holding world point (x, y) (may lie outside the map)."""
+        return world_cell(x, y, self.resolution)
+
     def room_at(self, x: float, y: float) -> int:
-        r, c = int(y // self.resolution), int(x // self.resolution)
+        r, c = self.cell(x, y)
         if 0 <= r < self.shape[0] and 0 <= c < self.shape[1]:
             return int(self.room_map[r, c])
         return -1
 
     def is_free(self, x: float, y: float, dilation_px: int = AGENT_DILATION_PX) -> bool:
-        r, c = int(np.floor(y / self.resolution)), int(np.floor(x / self.resolution))
+        r, c = self.cell(x, y)
         if not (0 <= r < self.shape[0] and 0 <= c < self.shape[1]):
             return False
         return not bool(self.dilated_occupancy(dilation_px)[r, c])
