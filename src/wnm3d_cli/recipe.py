@@ -372,6 +372,15 @@ class Recipe:
         return dataclasses.replace(self, model=dataclasses.replace(self.model, variant=variant))
 
 
+def first_difference(a: Any, b: Any, prefix: str = "") -> str:
+    """`key.path: A there, B here` for the first differing leaf of two nested dicts (for error messages)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for key in sorted(set(a) | set(b)):
+            if a.get(key) != b.get(key):
+                return first_difference(a.get(key), b.get(key), f"{prefix}.{key}" if prefix else key)
+    return f"{prefix}: {a!r} there, {b!r} here"
+
+
 def _to_plain(value: Any) -> Any:
     if dataclasses.is_dataclass(value):
         return {f.name: _to_plain(getattr(value, f.name)) for f in dataclasses.fields(value)}

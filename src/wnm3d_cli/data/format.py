@@ -24,7 +24,7 @@ import pyarrow.parquet as pq
 from .. import __version__
 from ..errors import UserError
 from ..io import atomic_write_json
-from ..recipe import Recipe
+from ..recipe import Recipe, first_difference
 from ..sim.scene import BENCHMARK_VERSION
 
 SCHEMA_VERSION = 1
@@ -87,7 +87,7 @@ def check_manifest(existing: dict[str, Any], wanted: dict[str, Any], folder: Pat
     for key, label in (("kind", "kind"), ("data_recipe_hash", "data recipe"), ("tasks", "task count")):
         if existing.get(key) != wanted.get(key):
             if key == "data_recipe_hash":
-                diff = _first_difference(existing.get("data_recipe", {}), wanted["data_recipe"])
+                diff = first_difference(existing.get("data_recipe", {}), wanted["data_recipe"])
                 raise UserError(f"{folder} was collected under another recipe ({diff}); use another --out")
             raise UserError(
                 f"{folder} holds a dataset with {label} {existing.get(key)!r}, asked for {wanted.get(key)!r}; use another --out"
@@ -95,14 +95,6 @@ def check_manifest(existing: dict[str, Any], wanted: dict[str, Any], folder: Pat
     for key in set(wanted) - {"kind", "data_recipe_hash", "tasks", "data_recipe", "recipe_name", "shards"}:
         if existing.get(key) != wanted.get(key):
             raise UserError(f"{folder} was collected with {key}={existing.get(key)!r}, asked {wanted.get(key)!r}")
-
-
-def _first_difference(a: Any, b: Any, prefix: str = "") -> str:
-    if isinstance(a, dict) and isinstance(b, dict):
-        for key in sorted(set(a) | set(b)):
-            if a.get(key) != b.get(key):
-                return _first_difference(a.get(key), b.get(key), f"{prefix}.{key}" if prefix else key)
-    return f"{prefix}: {a!r} there, {b!r} here"
 
 
 def write_manifest(folder: Path, manifest: dict[str, Any]) -> None:

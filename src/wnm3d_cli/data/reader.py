@@ -14,7 +14,8 @@ from ..errors import UserError
 from ..recipe import Recipe
 from ..sim.geometry import local_increments
 from . import schema
-from .format import SCHEMA_VERSION, _first_difference, check_schema, data_recipe_hash, data_recipe_view, read_json, read_parquet, shard_name
+from ..recipe import first_difference
+from .format import SCHEMA_VERSION, check_schema, data_recipe_hash, data_recipe_view, read_json, read_parquet, shard_name
 from .images import decode_depth, decode_rgb
 from .normalize import ActionNormalizer, action_statistics
 
@@ -37,7 +38,7 @@ class DatasetReader:
         if kinds is not None and self.info.get("kind") not in kinds:
             raise UserError(f"{self.folder} holds a {self.info.get('kind')!r} dataset, expected one of {list(kinds)}")
         if recipe is not None and self.info.get("data_recipe_hash") != data_recipe_hash(recipe):
-            diff = _first_difference(self.info.get("data_recipe", {}), data_recipe_view(recipe))
+            diff = first_difference(self.info.get("data_recipe", {}), data_recipe_view(recipe))
             raise UserError(f"{self.folder} was collected under another recipe than {recipe.name!r} ({diff})")
         self.stats: dict[str, Any] = read_json(self.folder / "meta" / "stats.json", "dataset statistics")
         self.kind: str = self.info["kind"]

@@ -211,11 +211,11 @@ def load_flow_ridge(path: str | Path, recipe: Recipe) -> FlowRidge:
     if not isinstance(doc, dict) or doc.get("format") != RIDGE_FORMAT:
         raise UserError(f"{path} is not a wnm3d flow ridge file (format {RIDGE_FORMAT!r} expected)")
     if doc.get("fit_hash") != fit_hash(recipe):
-        from ..data.format import _first_difference
+        from ..recipe import first_difference
 
         raise UserError(
             f"flow ridge {path} was fitted on another recipe than {recipe.name!r} "
-            f"({_first_difference(doc.get('fit_recipe', {}), fit_view(recipe))})"
+            f"({first_difference(doc.get('fit_recipe', {}), fit_view(recipe))})"
         )
     try:
         ridge = FlowRidge.from_dict(doc["map"])

@@ -78,7 +78,7 @@ def inspect_policy(path: str | Path, recipe: Recipe | None = None, variant: str 
     is used whole.
     """
     from ..train.checkpoint import open_checkpoint
-    from ..train.sft import check_compatible
+    from ..train.checkpoint import check_compatible
 
     what = f"--policy {path}"
     ckpt = open_checkpoint(path)

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import json
 import re
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -23,7 +23,7 @@ from safetensors.torch import load_file, save_file
 from .. import __version__
 from ..errors import UserError
 from ..io import atomic_dir, canonical_json, remove_stale_temporaries
-from ..recipe import Recipe, recipe_from_dict
+from ..recipe import Recipe, first_difference, recipe_from_dict
 
 STEP_DIR = re.compile(r"^step-(\d{6,})$")
 FINAL = "final"
@@ -133,3 +133,17 @@ def prune(run: Path, keep: int) -> None:
     steps = sorted((int(m.group(1)), p) for p in run.iterdir() if (m := STEP_DIR.match(p.name)))
     for _, p in steps[:-keep] if keep > 0 else []:
         shutil.rmtree(p)
+
+
+def model_view(recipe: Recipe) -> dict:
+    """What a checkpoint's weights depend on: another value here means another model."""
+    return {"model": asdict(recipe.model), "sim": asdict(recipe.sim)}
+
+
+def check_compatible(ckpt_recipe: Recipe, recipe: Recipe, what: str) -> None:
+    if ckpt_recipe.model.variant != recipe.model.variant:
+        raise UserError(f"{what} is a WNM-{ckpt_recipe.model.variant.upper()} checkpoint, "
+                        f"this run is WNM-{recipe.model.variant.upper()} (--variant)")
+    if model_view(ckpt_recipe) != model_view(recipe):
+        diff = first_difference(model_view(ckpt_recipe), model_view(recipe))
+        raise UserError(f"{what} was trained under another recipe ({diff})")

@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
@@ -24,7 +24,7 @@ from ..data.loader import SampleSpec, TrajectorySamples
 from ..data.normalize import ActionNormalizer
 from ..data.reader import DatasetReader
 from ..models.world_model import WorldActionModel, build_model
-from .checkpoint import FINAL, latest_checkpoint, open_checkpoint, prune, save_checkpoint, step_path
+from .checkpoint import FINAL, check_compatible, latest_checkpoint, open_checkpoint, prune, save_checkpoint, step_path
 from .distributed import Distributed
 from .objective import world_action_objective
 
@@ -44,22 +44,6 @@ class SftSettings:
     max_steps: int | None = None  # stop early (tests, interruption drills); the schedule is unchanged
     keep_checkpoints: int = 2
     extra: dict = field(default_factory=dict)
-
-
-def model_view(recipe: Recipe) -> dict:
-    """What a checkpoint's weights depend on: another value here means another model."""
-    return {"model": asdict(recipe.model), "sim": asdict(recipe.sim)}
-
-
-def check_compatible(ckpt_recipe: Recipe, recipe: Recipe, what: str) -> None:
-    if ckpt_recipe.model.variant != recipe.model.variant:
-        raise UserError(f"{what} is a WNM-{ckpt_recipe.model.variant.upper()} checkpoint, "
-                        f"this run is WNM-{recipe.model.variant.upper()} (--variant)")
-    if model_view(ckpt_recipe) != model_view(recipe):
-        from ..data.format import _first_difference
-
-        diff = _first_difference(model_view(ckpt_recipe), model_view(recipe))
-        raise UserError(f"{what} was trained under another recipe ({diff})")
 
 
 def load_frozen_encoder(model: WorldActionModel, path: Path, module: str) -> None:
