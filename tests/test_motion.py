@@ -9,20 +9,10 @@ from wnm3d_cli.sim.motion import CONTACT_BACKOFF_M, execute, segment_hit
 from wnm3d_cli.sim.scene import Scene, load_scene
 
 RES = 0.05
-_KEEP = []  # the scene module caches dilations by array id: keep hand-made rasters alive
 
 
 def make_scene(occupancy, name="hand") -> Scene:
-    occ = np.asarray(occupancy, dtype=bool).copy()
-    occ.setflags(write=False)
-    scene = Scene(
-        scene_id=name, seed=0, resolution=RES, occupancy=occ,
-        height=np.where(occ, 2.6, 0.0).astype(np.float32),
-        room_map=np.where(occ, -1, 0).astype(np.int16), landmark_map=np.full(occ.shape, -1, np.int16),
-        rooms=(), doors=(), landmarks=(),
-    )
-    _KEEP.append(scene)
-    return scene
+    return Scene.from_occupancy(occupancy, name, RES)
 
 
 def walled_room():

@@ -27,10 +27,7 @@ def room(rows=160, cols=320, blocks=(), name="open"):
     occ[0, :] = occ[-1, :] = occ[:, 0] = occ[:, -1] = True
     for x0, y0, x1, y1 in blocks:
         occ[int(y0 / RES):int(y1 / RES), int(x0 / RES):int(x1 / RES)] = True
-    occ.setflags(write=False)
-    scene = Scene(scene_id=name, seed=0, resolution=RES, occupancy=occ, height=np.where(occ, 2.6, 0).astype(np.float32),
-                  room_map=np.where(occ, -1, 0).astype(np.int16), landmark_map=np.full(occ.shape, -1, np.int16),
-                  rooms=(), doors=(), landmarks=())
+    scene = Scene.from_occupancy(occ, name, RES)
     _KEEP.append(scene)
     return scene
 

@@ -20,10 +20,7 @@ _KEEP = []
 def open_room():
     occ = np.zeros((160, 320), dtype=bool)
     occ[0, :] = occ[-1, :] = occ[:, 0] = occ[:, -1] = True
-    occ.setflags(write=False)
-    scene = Scene(scene_id="open", seed=0, resolution=RES, occupancy=occ, height=np.where(occ, 2.6, 0).astype(np.float32),
-                  room_map=np.where(occ, -1, 0).astype(np.int16), landmark_map=np.full(occ.shape, -1, np.int16),
-                  rooms=(), doors=(), landmarks=())
+    scene = Scene.from_occupancy(occ, "open", RES)
     _KEEP.append(scene)
     return scene
 

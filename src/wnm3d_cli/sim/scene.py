@@ -120,6 +120,18 @@ class Scene:
     doors: tuple[Door, ...]
     landmarks: tuple[Landmark, ...]
 
+    @classmethod
+    def from_occupancy(cls, occupancy, scene_id: str = "hand", resolution: float = RESOLUTION_M) -> "Scene":
+        """A one-room scene from a hand-made occupancy raster (blocked cells become walls)."""
+        occ = np.asarray(occupancy, dtype=bool).copy()
+        occ.setflags(write=False)
+        return cls(
+            scene_id=scene_id, seed=0, resolution=resolution, occupancy=occ,
+            height=np.where(occ, WALL_HEIGHT_M, 0.0).astype(np.float32),
+            room_map=np.where(occ, -1, 0).astype(np.int16), landmark_map=np.full(occ.shape, -1, np.int16),
+            rooms=(), doors=(), landmarks=(),
+        )
+
     @property
     def shape(self) -> tuple[int, int]:
         return self.occupancy.shape
