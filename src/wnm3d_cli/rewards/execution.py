@@ -108,3 +108,13 @@ def goal_distances(scene: Scene, goal, points, dilation_px: int) -> np.ndarray:
     d = np.asarray(geodesic_field(scene, goal, dilation_px=dilation_px).distance(pts), dtype=np.float64).reshape(-1)
     euclid = np.linalg.norm(pts - np.asarray(goal, dtype=np.float64), axis=1)
     return np.where(np.isfinite(d), d, euclid)
+
+
+def checked_rollout(actions, record, scene: Scene, recipe: Recipe,
+                    rollout: PlanRollout | None = None) -> tuple[np.ndarray, PlanRollout]:
+    """What every action-side reward starts from: the record checked against the scene and the
+    recipe's goal radius, the plan as float64, and its (possibly shared) deployment rollout."""
+    record.check_scene(scene)
+    record.check_config(recipe.rewards.stopping.goal_radius_m)
+    acts = np.asarray(actions, dtype=np.float64)
+    return acts, rollout if rollout is not None else rollout_plan(scene, record.pose, acts, record.goal, recipe)

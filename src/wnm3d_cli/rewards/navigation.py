@@ -31,7 +31,7 @@ import numpy as np
 from ..recipe import Recipe
 from ..sim.geometry import rotation, wrap_angle
 from ..sim.scene import Scene
-from .execution import STATIONARY_EPS_M, PlanRollout, goal_distances, rollout_plan
+from .execution import STATIONARY_EPS_M, PlanRollout, checked_rollout, goal_distances
 from .record import RewardRecord
 
 TERMS = ("progress", "length", "goal", "entry", "collision", "route", "backward", "yaw_path", "yaw_rate", "yaw_gross")
@@ -102,10 +102,7 @@ def navigation_reward(actions, record: RewardRecord, scene: Scene, recipe: Recip
                       rollout: PlanRollout | None = None) -> NavigationTerms:
     """R_c^nav for the B chunks of a generated plan (32, 3) at the record's state."""
     cfg = recipe.rewards.navigation
-    record.check_scene(scene)
-    record.check_config(recipe.rewards.stopping.goal_radius_m)
-    acts = np.asarray(actions, dtype=np.float64)
-    ro = rollout if rollout is not None else rollout_plan(scene, record.pose, acts, record.goal, recipe)
+    acts, ro = checked_rollout(actions, record, scene, recipe, rollout)
     n, b = ro.per_block, ro.chunks
     q = ro.positions
     yaw0 = record.pose[2]

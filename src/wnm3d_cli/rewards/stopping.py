@@ -22,7 +22,7 @@ import numpy as np
 
 from ..recipe import Recipe
 from ..sim.scene import Scene
-from .execution import PlanRollout, goal_distances, rollout_plan
+from .execution import PlanRollout, checked_rollout, goal_distances
 from .record import RewardRecord
 
 
@@ -54,10 +54,7 @@ def stopping_reward(actions, record: RewardRecord, scene: Scene, recipe: Recipe,
                     rollout: PlanRollout | None = None) -> StoppingTerms:
     """R_c^stop for the B chunks of a generated plan (32, 3) at the record's state."""
     cfg = recipe.rewards.stopping
-    record.check_scene(scene)
-    record.check_config(recipe.rewards.stopping.goal_radius_m)
-    acts = np.asarray(actions, dtype=np.float64)
-    ro = rollout if rollout is not None else rollout_plan(scene, record.pose, acts, record.goal, recipe)
+    acts, ro = checked_rollout(actions, record, scene, recipe, rollout)
     n, b = ro.per_block, ro.chunks
     q = ro.positions
     euclid = np.linalg.norm(q - record.goal, axis=1)
