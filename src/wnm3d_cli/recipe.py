@@ -226,6 +226,17 @@ class GrpoConfig:
     records: int = 96000
     checkpoint_every: int = 100
     seed: int = 0
+    # Not in the paper's table; DanceGRPO's public defaults.
+    betas: tuple[float, float] = (0.9, 0.999)
+    eps: float = 1e-8
+    weight_decay: float = 1e-4
+    grad_clip: float = 1.0
+    # How transition log-densities are reduced over event dims. The paper's clip thresholds
+    # (5e-4 / 0.01) come from DanceGRPO's code, which takes the mean. With the sum the log-ratio
+    # grows with the event size (10^3-10^5 dims): on the smoke recipe after one step at lr 1e-5,
+    # the sum puts 72% of visual ratios outside 1 +- 5e-4 (max |r - 1| 0.044), the mean none (2e-5).
+    log_prob_reduction: Literal["sum", "mean"] = "mean"
+    decode_batch: int = 16  # samples per VAE decode call when scoring future views
 
 
 @dataclass(frozen=True)
@@ -498,6 +509,11 @@ def validate(recipe: Recipe) -> None:
         (1 <= recipe.data.jpeg_quality <= 100, "data.jpeg_quality must be in [1, 100]"),
         (all(0 <= t < recipe.flow.sample_steps for s in recipe.grpo.strata for t in s),
          "grpo.strata must index transitions of the flow.sample_steps sampler"),
+        (all(len(s) > 0 for s in recipe.grpo.strata), "grpo.strata must not be empty"),
+        (recipe.grpo.branches >= 2, "grpo.branches (H) must be at least 2 for a group advantage"),
+        (recipe.grpo.condition_batch > 0 and recipe.grpo.updates > 0 and recipe.grpo.records > 0,
+         "grpo.condition_batch, grpo.updates and grpo.records must be positive"),
+        (abs(sum(recipe.grpo.chunk_weights) - 1.0) < 1e-6, "grpo.chunk_weights must sum to 1"),
     ]
     for ok, message in checks:
         if not ok:

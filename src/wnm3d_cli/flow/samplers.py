@@ -336,3 +336,64 @@ def replay_log_prob(fn: VelocityFn, transition: JointTransition, *, blocks: int,
     return joint_log_prob(transition.video_next.detach(), video_mean, video_std, transition.action_next.detach(),
                           action_mean, action_std, blocks=blocks, action_dims=action_dims,
                           block0_frames=transition.block0_frames, reduction=reduction)
+
+
+def counterfactual_sample(fn: VelocityFn, branch_fn: VelocityFn, video_init: Tensor, action_init: Tensor, sigmas,
+                          noises: Sequence[tuple[Tensor, Tensor]], taus: Sequence[int],
+                          branch_noises: Sequence[tuple[Tensor, Tensor]], *, branches: int, blocks: int,
+                          eta_video: float, eta_action: float, action_dims: int = 3, cfg_scale: float = 1.0,
+                          uncond_fn: VelocityFn | None = None, branch_uncond_fn: VelocityFn | None = None,
+                          guide_action: bool = False, video_block0: Tensor | None = None,
+                          reduction: Reduction = "sum") -> list[SdeTrajectory]:
+    """Stage III's counterfactual groups: for each intervention ``taus[k]``, ``branches`` (H) samples per
+    condition that share the initial latents and every exogenous increment but the one at ``taus[k]``.
+
+    ``fn``/``uncond_fn`` take the N condition rows; ``branch_fn``/``branch_uncond_fn`` the same
+    conditions tiled H times (row ``h * N + n`` is branch h of condition n, ``Tensor.repeat`` order).
+    ``noises[i]`` ([N, ...] pairs) drives transition i of every branch except at ``taus[k]``, where
+    ``branch_noises[k]`` ([H * N, ...]) does. Since the branches agree exactly before their
+    intervention, the shared prefix of the trajectory is computed once per condition (the trunk,
+    which every stratum branches off) and only the steps from ``taus[k]`` on run H times: row
+    ``h * N + n`` of the k-th result equals ``sde_sample(..., intervene_at=taus[k],
+    branch_noise=branch_noises[k][h * N + n])`` for condition n. Each result records its
+    intervened transition only (the one Stage III replays).
+    """
+    _check_eta(eta_video, eta_action)
+    grid = _grid(sigmas)
+    steps = len(grid) - 1
+    if len(noises) != steps:
+        raise ValueError(f"{steps} transitions need {steps} noise pairs, got {len(noises)}")
+    if len(branch_noises) != len(taus) or not all(0 <= t < steps for t in taus):
+        raise ValueError("one branch-noise pair per intervention, each a transition index of the grid")
+    if branches < 1:
+        raise ValueError("branches must be positive")
+    f0 = _block0_frames(video_init, video_block0)
+    tile = lambda t: t.repeat(branches, *([1] * (t.ndim - 1)))  # noqa: E731
+
+    def transition(velocity, uncond, video, action, i, noise_pair) -> JointTransition:
+        sb = sigma_blocks_at(grid[i], video.shape[0], blocks, hold_block0=f0 > 0, dtype=video.dtype,
+                             device=video.device)
+        v_video, v_action = guided_velocity(velocity, video, action, sb, cfg_scale=cfg_scale, uncond_fn=uncond,
+                                            guide_action=guide_action)
+        return joint_sde_step(video, action, v_video, v_action, grid[i], grid[i + 1], eta_video=eta_video,
+                              eta_action=eta_action, noise_video=noise_pair[0], noise_action=noise_pair[1],
+                              blocks=blocks, action_dims=action_dims, block0_frames=f0, index=i, sigma_blocks=sb,
+                              reduction=reduction)
+
+    trunk: dict[int, tuple[Tensor, Tensor]] = {}
+    video, action = _hold(video_init, video_block0), action_init
+    for i in range(max(taus) + 1):
+        trunk[i] = (video, action)
+        if i < max(taus):
+            step = transition(fn, uncond_fn, video, action, i, noises[i])
+            video, action = step.video_next, step.action_next
+    out = []
+    for tau, branch_noise in zip(taus, branch_noises):
+        video, action = (tile(x) for x in trunk[tau])
+        kept = transition(branch_fn, branch_uncond_fn, video, action, tau, branch_noise)
+        video, action = kept.video_next, kept.action_next
+        for i in range(tau + 1, steps):
+            step = transition(branch_fn, branch_uncond_fn, video, action, i, (tile(noises[i][0]), tile(noises[i][1])))
+            video, action = step.video_next, step.action_next
+        out.append(SdeTrajectory(video, action, tuple(grid), (kept,)))
+    return out

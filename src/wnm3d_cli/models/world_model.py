@@ -160,15 +160,23 @@ class WorldActionModel(nn.Module):
         The frozen encoders run without gradient; the adapter (3-D) or the 2-D prefix projection
         is differentiable.
         """
+        return self.prefix_from_features(self.prefix_features(history))
+
+    @torch.no_grad()
+    def prefix_features(self, history: Tensor):
+        """The frozen half of :meth:`encode_prefix`: geometry levels (3-D) or VAE latents (2-D).
+
+        Stage III replays several transitions of one condition batch; it computes these once.
+        """
         self._check_frames(history, "history", self.recipe.model.history)
         if self.variant == "3d":
             size = self.recipe.model.geometry.image_size
-            with torch.no_grad():
-                levels = self.geometry_encoder(prepare_geometry_input(history.transpose(1, 2), size), heads=False).levels
-            return self.adapter(levels)
-        with torch.no_grad():
-            latents = self.vae.encode(history)
-        return self.prefix2d(latents)
+            return self.geometry_encoder(prepare_geometry_input(history.transpose(1, 2), size), heads=False).levels
+        return self.vae.encode(history)
+
+    def prefix_from_features(self, features) -> Tensor:
+        """The trainable half of :meth:`encode_prefix`: the adapter (3-D) or the 2-D prefix projection."""
+        return self.adapter(features) if self.variant == "3d" else self.prefix2d(features)
 
     def tokenize(self, instructions: str | Sequence[str]) -> tuple[Tensor, Tensor]:
         """Instruction ids and mask for the embedded text encoder."""

@@ -137,9 +137,12 @@ def decode_actions(normalizer: ActionNormalizer, normalized: np.ndarray) -> np.n
     return normalizer.denormalize(np.clip(a, -1.0, 1.0))
 
 
-def paired_velocity_fns(model, prefix: torch.Tensor, context, cfg_scale: float):
+def paired_velocity_fns(model, prefix: torch.Tensor, context, cfg_scale: float, *, differentiable: bool = False):
     """``(fn, uncond_fn)`` as :meth:`WorldActionModel.guided_velocity_fns` gives them, with both
     branches computed in one DiT call over a doubled batch.
+
+    ``differentiable=True`` runs the full model forward (:meth:`WorldActionModel.velocity`) with
+    gradients instead of the cached no-grad sampler path: Stage III replays transitions with it.
 
     The conditional and unconditional conditions are stacked once (the unconditional half hides
     the instruction, exactly ``context.without_instruction()``); ``fn`` runs both halves and keeps
@@ -149,14 +152,19 @@ def paired_velocity_fns(model, prefix: torch.Tensor, context, cfg_scale: float):
     """
     from ..models.context import Context
 
+    def velocity_fn(p, c):
+        if differentiable:
+            return lambda video_x, action_x, sigma_blocks: model.velocity(p, c, video_x, action_x, sigma_blocks)
+        return model.velocity_fn(p, c)
+
     if cfg_scale == 1.0:
-        return model.velocity_fn(prefix, context), None
+        return velocity_fn(prefix, context), None
     n = prefix.shape[0]
     bare = context.without_instruction()
     clip = None if context.clip is None else torch.cat([context.clip, bare.clip])
     both = Context(torch.cat([context.tokens, bare.tokens]), torch.cat([context.mask, bare.mask]),
                    context.instruction_start, clip)
-    joint = model.velocity_fn(torch.cat([prefix, prefix]), both)
+    joint = velocity_fn(torch.cat([prefix, prefix]), both)
     kept: dict[str, Any] = {}
 
     def run(video_x, action_x, sigma_blocks):

@@ -208,7 +208,7 @@ class SftTrainer:
         log = out / "metrics.jsonl"
         if self.dist.is_main:
             out.mkdir(parents=True, exist_ok=True)
-            _truncate_log(log, start)
+            truncate_log(log, start)
         every = self.recipe.sft.checkpoint_every
         stop = self.total_steps if self.s.max_steps is None else min(self.total_steps, self.s.max_steps)
         params = self.model.trainable_parameters()
@@ -243,14 +243,14 @@ class SftTrainer:
         return out / FINAL
 
 
-def _truncate_log(path: Path, step: int) -> None:
-    """Keep the log lines of steps <= `step` (what the resumed checkpoint had done)."""
+def truncate_log(path: Path, step: int, key: str = "step") -> None:
+    """Keep the log lines whose `key` (step or update) is <= `step`: what the resumed checkpoint had done."""
     if not path.exists():
         return
     kept = []
     for line in path.read_text().splitlines():
         try:
-            if json.loads(line)["step"] <= step:
+            if json.loads(line)[key] <= step:
                 kept.append(line)
         except (json.JSONDecodeError, KeyError):
             break

@@ -1,0 +1,379 @@
+"""Stage III: Counterfactual DanceGRPO on fixed policy-visited records (paper Sec. 3.4, Appendix A.5).
+
+One *update* is one sampling round over a condition batch:
+
+1. ``grpo.condition_batch`` records are drawn (a permutation per epoch of the fixed record set,
+   seeded by ``(seed, epoch)``) and one transition tau_k per stratum (seeded by ``(seed, update)``),
+   shared by the batch.
+2. Every condition gets its initial latents and exogenous SDE increments from a generator seeded
+   by ``(seed, update, record)``; for each stratum H branches share them all except at tau_k
+   (:func:`~wnm3d_cli.flow.samplers.counterfactual_sample`). The sampler is the 16-step reverse
+   SDE with eta_v / eta_a and CFG on the video branch, as the policy samples.
+3. The completed samples are scored without stepping the simulator: decoded future views for the
+   visual stream (plus the flow-action bonus when a ridge is given), the decoded physical actions
+   for the navigation and stopping streams (:func:`~wnm3d_cli.rewards.score_sample`); advantages
+   are standardised per stream within each condition-stratum group (per chunk for the action
+   streams, masked chunks excluded).
+4. Gradients flow only through the intervened transitions, replayed with the full model forward.
+   The strata are replayed one after another with an optimiser step each: the old densities are
+   those of the sampling policy (computed once, before the first step, on the same replay path, so
+   the first stratum's ratios are exactly 1), and later strata see the ratios of a policy that has
+   already moved, which is where the clipped surrogate acts. With one step per sampling round
+   every ratio would be exactly 1 and the clip a no-op.
+
+The update index alone fixes the conditions, the strata and every noise, so resuming from the
+newest complete checkpoint repeats the uninterrupted run exactly; conditions split across torchrun
+ranks with gradients averaged as in ``sft``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from ..data.dagger import ChunkRows
+from ..data.loader import history_indices
+from ..data.normalize import ActionNormalizer
+from ..data.reader import DatasetReader
+from ..errors import UserError
+from ..flow.samplers import counterfactual_sample, replay_log_prob
+from ..flow.schedule import inference_sigmas
+from ..models.world_model import WorldActionModel, build_model
+from ..recipe import Recipe
+from ..rewards import RewardRecord, load_flow_ridge, score_sample
+from ..rollout.policy import decode_actions, paired_velocity_fns
+from ..sim.scene import Scene, load_scene
+from .checkpoint import FINAL, check_compatible, latest_checkpoint, open_checkpoint, prune, save_checkpoint, step_path
+from .distributed import Distributed
+from .grpo_objective import StratumRatios, group_advantages, group_spread, ratio_stats, stage3_loss
+from .objective import frame_to_image, frames_to_video
+from .sft import TrainingDiverged, truncate_log
+
+STREAMS = ("visual", "nav", "stop")
+
+
+@dataclass
+class GrpoSettings:
+    init: Path
+    data: Path
+    out: Path
+    flow_ridge: Path | None = None
+    max_updates: int | None = None  # stop early (tests, interruption drills); the run is unchanged
+    keep_checkpoints: int = 2
+
+
+@dataclass(frozen=True)
+class Condition:
+    """One record as Stage III uses it: the policy's inputs and the reward's references."""
+
+    history: np.ndarray  # uint8 (K, H, W, 3)
+    current: np.ndarray  # uint8 (H, W, 3): I_t
+    instruction: str
+    record: RewardRecord
+    scene: Scene
+
+
+class Stage3Records:
+    """The fixed record set: ``grpo.records`` chunk rows of a records dataset, chosen by seed."""
+
+    def __init__(self, reader: DatasetReader, recipe: Recipe):
+        self.reader, self.recipe = reader, recipe
+        self.rows = ChunkRows(reader)
+        if len(self.rows) == 0:
+            raise UserError(f"{reader.folder} holds no chunk rows: nothing for Stage III to train on")
+        g = recipe.grpo
+        order = np.random.default_rng([g.seed, 3]).permutation(len(self.rows))
+        self.row_ids = np.sort(order[: min(g.records, len(self.rows))])
+
+    def __len__(self) -> int:
+        return len(self.row_ids)
+
+    def condition(self, j: int) -> Condition:
+        row = self.rows.row(int(self.row_ids[j]))
+        episode, t = int(row["episode_index"]), int(row["frame_index"])
+        k = self.recipe.model.history
+        frames = self.reader.rgb(episode, np.concatenate([history_indices(t, k), [t]]))
+        record = RewardRecord.from_chunk_row(row, current_frame=frames[k])
+        horizon = self.recipe.model.blocks * self.recipe.model.actions_per_block
+        if record.future_frames is None or len(record.future_frames) < horizon:
+            raise UserError(f"record {record.label} holds fewer than {horizon} future frames")
+        record.check_config(self.recipe.rewards.stopping.goal_radius_m)
+        scene = load_scene(record.scene_id)
+        record.check_scene(scene)
+        return Condition(frames[:k], frames[k], row["instruction"], record, scene)
+
+
+def file_digest(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+
+
+def _generator(*parts: int) -> torch.Generator:
+    digest = hashlib.sha256(("wnm3d-grpo/" + "/".join(str(int(p)) for p in parts)).encode()).digest()
+    return torch.Generator().manual_seed(int.from_bytes(digest[:8], "little") & ((1 << 63) - 1))
+
+
+def latents_to_frames(model: WorldActionModel, latents: torch.Tensor, batch: int) -> np.ndarray:
+    """uint8 (R, T, H, W, 3) decoded videos of latents [R, C, T', h, w], ``batch`` rows per VAE call."""
+    out = []
+    for i in range(0, latents.shape[0], batch):
+        video = model.vae.decode(latents[i : i + batch]).float()
+        frames = ((video.clamp(-1.0, 1.0) + 1.0) * 127.5).round().to(torch.uint8)
+        out.append(frames.permute(0, 2, 3, 4, 1).cpu().numpy())
+    return np.concatenate(out)
+
+
+class GrpoTrainer:
+    def __init__(self, recipe: Recipe, settings: GrpoSettings, dist: Distributed | None = None):
+        self.recipe, self.s = recipe, settings
+        self.dist = dist or Distributed.single()
+        g = recipe.grpo
+        self.init = open_checkpoint(settings.init)
+        if self.init.config.get("module"):
+            raise UserError(f"--init {settings.init} is a pretrained {self.init.config['module']} checkpoint, "
+                            f"not a world-action policy")
+        check_compatible(self.init.recipe(), recipe, f"--init {settings.init}")
+        self.normalizer = ActionNormalizer.from_dict(self.init.action_stats())
+        reader = DatasetReader(settings.data, recipe, kinds=("dagger",))
+        self.records = Stage3Records(reader, recipe)
+        self.ridge = load_flow_ridge(settings.flow_ridge, recipe) if settings.flow_ridge is not None else None
+        if g.condition_batch % self.dist.world_size:
+            raise UserError(f"grpo.condition_batch {g.condition_batch} is not divisible by the "
+                            f"{self.dist.world_size} processes")
+        self.batches_per_epoch = max(1, len(self.records) // g.condition_batch)
+        if len(self.records) < g.condition_batch:
+            raise UserError(f"{settings.data} holds {len(self.records)} records, fewer than grpo.condition_batch "
+                            f"{g.condition_batch}")
+        self.run_config = {
+            "stage": 3,
+            "init": str(Path(settings.init).resolve()),
+            "init_step": self.init.step,
+            "init_stage": self.init.config.get("stage"),
+            "data": str(Path(settings.data).resolve()),
+            "data_hash": reader.info["data_recipe_hash"],
+            "records": len(self.records),
+            "flow_ridge": None if settings.flow_ridge is None else file_digest(settings.flow_ridge),
+            "total_steps": g.updates,
+        }
+
+    # ---- model and optimiser ----------------------------------------------------------------
+
+    def build(self) -> None:
+        g = self.recipe.grpo
+        self.model = build_model(self.recipe, seed=g.seed)
+        self.model.load_state_dict(self.init.state_dict())
+        self.model.train()
+        self.params = self.model.trainable_parameters()
+        self.optimizer = torch.optim.AdamW(self.params, lr=g.lr, betas=g.betas, eps=g.eps,
+                                           weight_decay=g.weight_decay)
+
+    def _resume(self) -> int:
+        out = self.s.out
+        if (out / FINAL / "config.json").exists():
+            self._check_same_run(open_checkpoint(out / FINAL).config, out)
+            return -1
+        latest = latest_checkpoint(out)
+        if latest is None:
+            if out.exists() and any(p for p in out.iterdir() if p.name != "metrics.jsonl"):
+                raise UserError(f"{out} is not empty and holds no checkpoint of this run; use another --out")
+            return 0
+        self._check_same_run(latest.config, out)
+        self.model.load_state_dict(latest.state_dict())
+        self.optimizer.load_state_dict(latest.training_state()["optimizer"]["optimizer"])
+        return latest.step
+
+    def _check_same_run(self, config: dict, out: Path) -> None:
+        for key, value in {"recipe_hash": self.recipe.hash, **self.run_config}.items():
+            if config.get(key) != value:
+                raise UserError(f"{out} holds another run ({key} is {config.get(key)!r} there, {value!r} here); "
+                                f"use another --out")
+
+    def _save(self, path: Path, update: int) -> None:
+        save_checkpoint(path, model_state=self.model.state_dict(), recipe=self.recipe,
+                        action_stats=self.normalizer.to_dict(), step=update, config=self.run_config,
+                        optimizer_state={"optimizer": self.optimizer.state_dict()},
+                        training_state={"step": update})
+
+    # ---- one update -------------------------------------------------------------------------
+
+    def conditions_of(self, update: int) -> list[int]:
+        """Global record indices of this update's condition batch."""
+        g = self.recipe.grpo
+        epoch, position = divmod(update, self.batches_per_epoch)
+        order = np.random.default_rng([g.seed, 2_000 + epoch]).permutation(len(self.records))
+        return order[position * g.condition_batch : (position + 1) * g.condition_batch].tolist()
+
+    def taus_of(self, update: int) -> list[int]:
+        rng = np.random.default_rng([self.recipe.grpo.seed, 5_000 + update])
+        return [int(rng.choice(np.asarray(s))) for s in self.recipe.grpo.strata]
+
+    def _noise(self, update: int, ids: list[int]):
+        """Per condition: initial latents, the shared increments, and each stratum's branch increments."""
+        m, g, model = self.recipe.model, self.recipe.grpo, self.model
+        video_shape = (m.vae.latent_channels, *model.latent_shape)
+        action_shape = (m.blocks * m.actions_per_block, m.action_width)
+        steps, strata, h = self.recipe.flow.sample_steps, len(g.strata), g.branches
+        per = []
+        for rid in ids:
+            gen = _generator(g.seed, update, rid)
+            draw = lambda: (torch.randn(video_shape, generator=gen), torch.randn(action_shape, generator=gen))  # noqa: E731
+            init = draw()
+            shared = [draw() for _ in range(steps)]
+            branch = [[draw() for _ in range(h)] for _ in range(strata)]
+            per.append((init, shared, branch))
+        stack = lambda pairs: (torch.stack([p[0] for p in pairs]), torch.stack([p[1] for p in pairs]))  # noqa: E731
+        init = stack([p[0] for p in per])
+        shared = [stack([p[1][i] for p in per]) for i in range(steps)]
+        branch = [stack([p[2][k][b] for b in range(h) for p in per]) for k in range(strata)]  # row b * N + n
+        return init, shared, branch
+
+    @dataclass(frozen=True)
+    class Inputs:
+        """A condition batch's frozen encodings, computed once per update."""
+
+        features: object  # geometry levels (3-D) or history latents (2-D)
+        image: torch.Tensor
+        tokens: torch.Tensor
+        mask: torch.Tensor
+        block0: torch.Tensor
+
+    def _inputs(self, conds: list[Condition]) -> "GrpoTrainer.Inputs":
+        model = self.model
+        with torch.no_grad():
+            history = torch.from_numpy(np.stack([c.history for c in conds]))
+            image = frame_to_image(torch.from_numpy(np.stack([c.current for c in conds])))
+            tokens, mask = model.tokenize([c.instruction for c in conds])
+            return self.Inputs(model.prefix_features(frames_to_video(history)), image, tokens, mask,
+                               model.encode_current(image))
+
+    def _condition(self, x: "GrpoTrainer.Inputs"):
+        """Prefix C_t and context G_t (differentiable where their modules are trainable)."""
+        return self.model.prefix_from_features(x.features), self.model.encode_context(x.image, x.tokens, x.mask)
+
+    def _replay(self, prefix, context, transition):
+        """(logp_video [R], logp_action [R, B]) of a recorded transition under the current weights."""
+        flow, g, h = self.recipe.flow, self.recipe.grpo, self.recipe.grpo.branches
+        fn, ufn = paired_velocity_fns(self.model, prefix.repeat(h, 1, 1), context.repeat(h), flow.cfg_scale,
+                                      differentiable=True)
+        return replay_log_prob(fn, transition, blocks=self.model.blocks, eta_video=g.eta_visual,
+                               eta_action=g.eta_action, action_dims=self.recipe.model.action_dims,
+                               cfg_scale=flow.cfg_scale, uncond_fn=ufn, reduction=g.log_prob_reduction)
+
+    def _sample(self, update: int, ids: list[int], x: "GrpoTrainer.Inputs", prefix, context, taus: list[int]):
+        flow, g, model = self.recipe.flow, self.recipe.grpo, self.model
+        h = g.branches
+        with torch.no_grad():
+            (video_init, action_init), shared, branch = self._noise(update, ids)
+            fn, ufn = paired_velocity_fns(model, prefix, context, flow.cfg_scale)
+            bfn, bufn = paired_velocity_fns(model, prefix.repeat(h, 1, 1), context.repeat(h), flow.cfg_scale)
+            return counterfactual_sample(
+                fn, bfn, video_init, action_init, inference_sigmas(flow.sample_steps, flow.shift), shared, taus,
+                branch, branches=h, blocks=model.blocks, eta_video=g.eta_visual, eta_action=g.eta_action,
+                action_dims=self.recipe.model.action_dims, cfg_scale=flow.cfg_scale, uncond_fn=ufn,
+                branch_uncond_fn=bufn, video_block0=x.block0, reduction=g.log_prob_reduction)
+
+    def _score(self, conds: list[Condition], trajectory) -> dict[str, np.ndarray]:
+        """Reward arrays of one stratum: visual [N, H], nav/stop [N, H, B], nav_valid [N, H, B], actions."""
+        n, h = len(conds), self.recipe.grpo.branches
+        with torch.no_grad():
+            frames = latents_to_frames(self.model, trajectory.video, self.recipe.grpo.decode_batch)
+        actions = decode_actions(self.normalizer, trajectory.action.float().cpu().numpy())
+        blocks = self.model.blocks
+        out = {"visual": np.zeros((n, h)), "nav": np.zeros((n, h, blocks)), "nav_valid": np.zeros((n, h, blocks), bool),
+               "stop": np.zeros((n, h, blocks)), "actions": actions.reshape(h, n, *actions.shape[1:]).swapaxes(0, 1)}
+        for b in range(h):
+            for i, c in enumerate(conds):
+                r = b * n + i
+                s = score_sample(frames[r, 1:], actions[r], c.record, c.scene, self.recipe, self.ridge)
+                out["visual"][i, b] = s.visual
+                out["nav"][i, b], out["nav_valid"][i, b], out["stop"][i, b] = s.navigation, s.navigation_valid, s.stopping
+        return out
+
+    def update(self, update: int) -> dict:
+        g, dist = self.recipe.grpo, self.dist
+        tic = time.perf_counter()
+        ids = self.conditions_of(update)[dist.rank :: dist.world_size]
+        conds = [self.records.condition(j) for j in ids]
+        taus = self.taus_of(update)
+        x = self._inputs(conds)
+        with torch.no_grad():
+            prefix, context = self._condition(x)
+            trajectories = self._sample(update, ids, x, prefix, context, taus)
+            old = [self._replay(prefix, context, t.transitions[0]) for t in trajectories]
+        scores = [self._score(conds, t) for t in trajectories]
+        # rows h * N + n, as the sampler lays them out
+        rows = lambda a: torch.from_numpy(np.ascontiguousarray(np.swapaxes(a, 0, 1).reshape(-1, *a.shape[2:]))).float()  # noqa: E731
+        advantages = [{"visual": rows(group_advantages(s["visual"], eps=g.adv_eps)),
+                       "nav": rows(group_advantages(s["nav"], s["nav_valid"], eps=g.adv_eps)),
+                       "stop": rows(group_advantages(s["stop"], eps=g.adv_eps))} for s in scores]
+        logs: dict[str, list[float]] = {}
+        for k, t in enumerate(trajectories):
+            new_v, new_a = self._replay(*self._condition(x), t.transitions[0])
+            ratios = StratumRatios(torch.exp(new_v - old[k][0]), torch.exp(new_a - old[k][1]))
+            loss, terms = stage3_loss(ratios, advantages[k]["visual"], advantages[k]["nav"], advantages[k]["stop"], g)
+            if not torch.isfinite(loss):
+                raise TrainingDiverged(f"non-finite Stage-III loss at update {update}, stratum {k}; the last good "
+                                       f"checkpoint in {self.s.out} is intact")
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            dist.sync_gradients(self.params)
+            grad_norm = torch.nn.utils.clip_grad_norm_(self.params, g.grad_clip)
+            self.optimizer.step()
+            for key, value in {"loss": float(loss.detach()), **terms, **ratio_stats(ratios, g),
+                               "grad_norm": float(grad_norm)}.items():
+                logs.setdefault(key, []).append(value)
+        record = {"update": update + 1, "taus": taus, "lr": g.lr, **{k: float(np.mean(v)) for k, v in logs.items()}}
+        record.update(self._diagnostics(scores))
+        record = {k: (dist.mean(v) if isinstance(v, float) else v) for k, v in record.items()}
+        samples = len(taus) * g.branches * g.condition_batch
+        record["samples_per_s"] = samples / max(time.perf_counter() - tic, 1e-9)
+        return record
+
+    def _diagnostics(self, scores: list[dict]) -> dict[str, float]:
+        """Per stream: mean reward, mean within-group std, fraction of zero-spread groups; action diversity."""
+        out = {}
+        for q in STREAMS:
+            valid = [s.get(f"{q}_valid") for s in scores]
+            reward = np.concatenate([s[q].reshape(s[q].shape[0], s[q].shape[1], -1) for s in scores])
+            mask = None if valid[0] is None else np.concatenate([v.reshape(v.shape[0], v.shape[1], -1) for v in valid])
+            out[f"{q}_reward_mean"] = float(reward.mean() if mask is None else reward[mask].mean() if mask.any() else 0.0)
+            out[f"{q}_group_std"], out[f"{q}_zero_spread"] = group_spread(reward, mask)
+        actions = np.concatenate([s["actions"] for s in scores])  # [N * strata, H, 32, 3]
+        out["action_diversity"] = float(actions.std(axis=1).mean())
+        return out
+
+    # ---- the loop ---------------------------------------------------------------------------
+
+    def run(self, on_update: Callable[[dict], None] = lambda rec: None) -> Path:
+        self.build()
+        start = self._resume()
+        out = self.s.out
+        if start < 0:
+            return out / FINAL
+        total = self.recipe.grpo.updates
+        log = out / "metrics.jsonl"
+        if self.dist.is_main:
+            out.mkdir(parents=True, exist_ok=True)
+            truncate_log(log, start, key="update")
+        stop = total if self.s.max_updates is None else min(total, self.s.max_updates)
+        every = self.recipe.grpo.checkpoint_every
+        for u in range(start, stop):
+            record = self.update(u)
+            if self.dist.is_main:
+                with open(log, "a") as fh:
+                    fh.write(json.dumps(record, sort_keys=True) + "\n")
+                if (u + 1) % every == 0 and u + 1 < total:
+                    self._save(step_path(out, u + 1), u + 1)
+                    prune(out, self.s.keep_checkpoints)
+            self.dist.barrier()
+            on_update(record)
+        if stop == total and self.dist.is_main:
+            self._save(out / FINAL, total)
+        self.dist.barrier()
+        return out / FINAL
