@@ -248,3 +248,42 @@ def test_a_record_without_a_reward_field_is_refused():
            "future_images": []}
     with pytest.raises(UserError, match="expert_route"):
         RewardRecord.from_chunk_row(row)
+
+
+def _ddp_worker(rank, world, init_file, root, recipe_file, out):
+    import torch.distributed as dist
+
+    from wnm3d_cli.train.distributed import Distributed
+    from wnm3d_cli.train.grpo import GrpoSettings, GrpoTrainer
+
+    dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=world)
+    torch.set_num_threads(1)
+    settings = GrpoSettings(init=root / "init3d", data=root / "records", out=out, max_updates=2)
+    GrpoTrainer(load_recipe(recipe_file), settings, Distributed(rank, world)).run()
+    dist.destroy_process_group()
+
+
+def test_ddp_two_processes_match_one(setup, tmp_path):
+    """Conditions split across ranks with gradients averaged: the same updates as one process."""
+    from wnm3d_cli.train.checkpoint import latest_checkpoint
+
+    root, recipe_file = setup
+    _grpo(root, recipe_file, tmp_path / "single", "--max-updates", 2)
+    torch.multiprocessing.spawn(_ddp_worker, args=(2, str(tmp_path / "pg"), root, recipe_file, tmp_path / "ddp"),
+                                nprocs=2)
+    from safetensors.torch import load_file
+
+    init = load_file(root / "init3d" / "model.safetensors")
+    a = latest_checkpoint(tmp_path / "single").state_dict()
+    b = latest_checkpoint(tmp_path / "ddp").state_dict()
+    # Float rounding differs between the two layouts (~1e-7 in the rewards), and Adam turns the
+    # noise-level gradients of some scalars into full-size steps; so compare the whole update: the
+    # two runs' weights must differ by far less than either moved (unsynchronised gradients would
+    # leave them as far apart as they moved).
+    moved = torch.cat([(a[k] - init[k]).flatten() for k in a]).norm()
+    apart = torch.cat([(a[k] - b[k]).flatten() for k in a]).norm()
+    assert moved > 0 and apart < 0.01 * moved, (float(apart), float(moved))
+    single, ddp = _log(tmp_path / "single" / "metrics.jsonl"), _log(tmp_path / "ddp" / "metrics.jsonl")
+    assert [r["taus"] for r in ddp] == [r["taus"] for r in single]
+    for key in ("nav_reward_mean", "visual_reward_mean", "loss"):
+        assert [r[key] for r in ddp] == pytest.approx([r[key] for r in single], rel=1e-4, abs=1e-7), key

@@ -48,7 +48,7 @@ from ..flow.schedule import inference_sigmas
 from ..models.world_model import WorldActionModel, build_model
 from ..recipe import Recipe
 from ..rewards import RewardRecord, load_flow_ridge, score_sample
-from ..rollout.policy import decode_actions, paired_velocity_fns
+from ..rollout.policy import MIN_ROWS, decode_actions, paired_velocity_fns
 from ..sim.scene import Scene, load_scene
 from .checkpoint import FINAL, check_compatible, latest_checkpoint, open_checkpoint, prune, save_checkpoint, step_path
 from .distributed import Distributed
@@ -244,13 +244,17 @@ class GrpoTrainer:
         block0: torch.Tensor
 
     def _inputs(self, conds: list[Condition]) -> "GrpoTrainer.Inputs":
-        model = self.model
+        """Encoded in a batch of at least MIN_ROWS (CPU convolutions round a lone row differently),
+        so a condition's encodings do not depend on how many conditions its rank holds."""
+        model, n = self.model, len(conds)
+        padded = list(conds) + [conds[0]] * max(0, MIN_ROWS - n)
         with torch.no_grad():
-            history = torch.from_numpy(np.stack([c.history for c in conds]))
-            image = frame_to_image(torch.from_numpy(np.stack([c.current for c in conds])))
-            tokens, mask = model.tokenize([c.instruction for c in conds])
-            return self.Inputs(model.prefix_features(frames_to_video(history)), image, tokens, mask,
-                               model.encode_current(image))
+            history = torch.from_numpy(np.stack([c.history for c in padded]))
+            image = frame_to_image(torch.from_numpy(np.stack([c.current for c in padded])))
+            tokens, mask = model.tokenize([c.instruction for c in padded])
+            features = model.prefix_features(frames_to_video(history))
+            features = [f[:n] for f in features] if isinstance(features, (list, tuple)) else features[:n]
+            return self.Inputs(features, image[:n], tokens[:n], mask[:n], model.encode_current(image)[:n])
 
     def _condition(self, x: "GrpoTrainer.Inputs"):
         """Prefix C_t and context G_t (differentiable where their modules are trainable)."""
