@@ -126,6 +126,31 @@ def latest_checkpoint(run: Path) -> Checkpoint | None:
     return open_checkpoint(steps[-1][1]) if steps else None
 
 
+def open_run(out: Path, expected: dict[str, Any]) -> tuple[bool, Checkpoint | None]:
+    """``(finished, newest step checkpoint)`` of a training run folder about to be (re)started.
+
+    Refuses a folder that holds another run (a config value differing from ``expected``) or other
+    files and no checkpoint, so a stale ``--out`` is never trained over.
+    """
+    if (out / FINAL / "config.json").exists():
+        _check_same_run(open_checkpoint(out / FINAL).config, expected, out)
+        return True, None
+    latest = latest_checkpoint(out)
+    if latest is None:
+        if out.exists() and any(p for p in out.iterdir() if p.name != "metrics.jsonl"):
+            raise UserError(f"{out} is not empty and holds no checkpoint of this run; use another --out")
+        return False, None
+    _check_same_run(latest.config, expected, out)
+    return False, latest
+
+
+def _check_same_run(config: dict[str, Any], expected: dict[str, Any], out: Path) -> None:
+    for key, value in expected.items():
+        if config.get(key) != value:
+            raise UserError(f"{out} holds another run ({key} is {config.get(key)!r} there, {value!r} here); "
+                            f"use another --out")
+
+
 def prune(run: Path, keep: int) -> None:
     """Keep the `keep` newest step checkpoints (final/ is never touched)."""
     import shutil

@@ -50,7 +50,7 @@ from ..recipe import Recipe
 from ..rewards import RewardRecord, load_flow_ridge, score_sample
 from ..rollout.policy import MIN_ROWS, decode_actions, paired_velocity_fns
 from ..sim.scene import Scene, load_scene
-from .checkpoint import FINAL, check_compatible, latest_checkpoint, open_checkpoint, prune, save_checkpoint, step_path
+from .checkpoint import FINAL, check_compatible, open_checkpoint, open_run, prune, save_checkpoint, step_path
 from .distributed import Distributed
 from .grpo_objective import StratumRatios, group_advantages, group_spread, ratio_stats, stage3_loss
 from .objective import frame_to_image, frames_to_video
@@ -174,25 +174,15 @@ class GrpoTrainer:
                                            weight_decay=g.weight_decay)
 
     def _resume(self) -> int:
-        out = self.s.out
-        if (out / FINAL / "config.json").exists():
-            self._check_same_run(open_checkpoint(out / FINAL).config, out)
+        """Resume from the newest complete checkpoint of this same run (-1: already finished)."""
+        finished, latest = open_run(self.s.out, {"recipe_hash": self.recipe.hash, **self.run_config})
+        if finished:
             return -1
-        latest = latest_checkpoint(out)
         if latest is None:
-            if out.exists() and any(p for p in out.iterdir() if p.name != "metrics.jsonl"):
-                raise UserError(f"{out} is not empty and holds no checkpoint of this run; use another --out")
             return 0
-        self._check_same_run(latest.config, out)
         self.model.load_state_dict(latest.state_dict())
         self.optimizer.load_state_dict(latest.training_state()["optimizer"]["optimizer"])
         return latest.step
-
-    def _check_same_run(self, config: dict, out: Path) -> None:
-        for key, value in {"recipe_hash": self.recipe.hash, **self.run_config}.items():
-            if config.get(key) != value:
-                raise UserError(f"{out} holds another run ({key} is {config.get(key)!r} there, {value!r} here); "
-                                f"use another --out")
 
     def _save(self, path: Path, update: int) -> None:
         save_checkpoint(path, model_state=self.model.state_dict(), recipe=self.recipe,

@@ -24,7 +24,7 @@ from ..data.loader import SampleSpec, TrajectorySamples
 from ..data.normalize import ActionNormalizer
 from ..data.reader import DatasetReader
 from ..models.world_model import WorldActionModel, build_model
-from .checkpoint import FINAL, check_compatible, latest_checkpoint, open_checkpoint, prune, save_checkpoint, step_path
+from .checkpoint import FINAL, check_compatible, open_checkpoint, open_run, prune, save_checkpoint, step_path
 from .distributed import Distributed
 from .objective import world_action_objective
 
@@ -153,30 +153,17 @@ class SftTrainer:
     # ---- the loop ---------------------------------------------------------------------------
 
     def _check_run_folder(self) -> int:
-        """Resume from the newest complete checkpoint of this same run; refuse a folder of another run."""
-        out = self.s.out
-        if (out / FINAL / "config.json").exists():
-            final = open_checkpoint(out / FINAL)
-            self._check_same_run(final.config, out)
+        """Resume from the newest complete checkpoint of this same run (-1: already finished)."""
+        finished, latest = open_run(self.s.out, {"recipe_hash": self.recipe.hash, **self.run_config})
+        if finished:
             return -1
-        latest = latest_checkpoint(out)
         if latest is None:
-            if out.exists() and any(p for p in out.iterdir() if p.name != "metrics.jsonl"):
-                raise UserError(f"{out} is not empty and holds no checkpoint of this run; use another --out")
             return 0
-        self._check_same_run(latest.config, out)
         self.model.load_state_dict(latest.state_dict())
         state = latest.training_state()
         self.optimizer.load_state_dict(state["optimizer"]["optimizer"])
         self.scheduler.load_state_dict(state["optimizer"]["scheduler"])
         return latest.step
-
-    def _check_same_run(self, config: dict, out: Path) -> None:
-        mine = {"recipe_hash": self.recipe.hash, **self.run_config}
-        for key, value in mine.items():
-            if config.get(key) != value:
-                raise UserError(f"{out} holds another run ({key} is {config.get(key)!r} there, {value!r} here); "
-                                f"use another --out")
 
     def _save(self, path: Path, step: int) -> None:
         save_checkpoint(
