@@ -99,7 +99,10 @@ print(n)
 """
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
-    assert int(proc.stdout) == 6
+    from wnm3d_cli.recipe import load_recipe
+
+    shards = -(-TASKS // load_recipe("smoke").data.tasks_per_shard)
+    assert int(proc.stdout) == 2 * shards  # an episodes and a frames table per shard
 
 
 def test_loader_samples_match_the_stored_trajectory(dataset):
@@ -152,3 +155,83 @@ def test_bad_input_is_one_line_exit_2(dataset, tmp_path):
     proc = run("inspect", broken, "--contact-sheet", tmp_path / "s.png", check=False)
     assert proc.returncode == 2 and "truncated or corrupt" in proc.stderr
     assert digests(dataset) == before
+
+
+# ---------------------------------------------------------------- the producer's fast paths
+
+
+def test_batch_encoders_give_the_reference_bytes():
+    from wnm3d_cli.data.images import decode_rgb, depth_mm, encode_depth, encode_rgb, encode_rgb_batch
+
+    rng = np.random.default_rng(0)
+    depth = rng.uniform(-1.0, 70.0, size=(3, 8, 16)).astype(np.float32)
+    depth[0, 0, :6] = [np.nan, np.inf, -np.inf, 65.535, 0.0005, 0.0015]  # NaN, clips, halves to even
+    depth[1] = np.round(depth[1] * 2000) / 2000
+    def formula(d):  # images.py's reference expression
+        with np.errstate(over="ignore"):
+            return np.clip(np.round(np.nan_to_num(d, nan=0.0, posinf=65.535) * 1000.0), 0, 65535).astype("<u2")
+
+    reference = formula(depth)
+    assert np.array_equal(depth_mm(depth), reference)
+    assert depth_mm(depth)[0, 0, :6].tolist() == [0, 65535, 0, 65535, 0, 2]
+    wide = depth.astype(np.float64)  # other dtypes take the formula itself, in their own precision
+    assert np.array_equal(depth_mm(wide), formula(wide))
+    assert encode_depth(depth[2]) == reference[2].tobytes()
+    frames = rng.integers(0, 256, size=(4, 16, 24, 3), dtype=np.uint8)
+    for fmt in ("jpeg", "png"):
+        batch = encode_rgb_batch(frames, fmt, 95)
+        assert batch == [encode_rgb(f, fmt, 95) for f in frames]
+    assert np.array_equal(decode_rgb(encode_rgb_batch(frames, "png")[1]), frames[1])
+
+
+def test_column_builders_match_plain_pyarrow_arrays():
+    import pyarrow as pa
+
+    from wnm3d_cli.data import astar as A
+    from wnm3d_cli.data.schema import EPISODES
+
+    depth = np.arange(3 * 4 * 5, dtype="<u2").reshape(3, 4, 5)
+    assert A._fixed_width_binary(depth).equals(pa.array([f.tobytes() for f in depth], type=pa.binary()))
+    routes = [np.array([[0.0, 1.0], [2.5, -3.0]]), np.array([[7.0, 8.0]])]
+    want = pa.array([r.tolist() for r in routes], type=EPISODES.field("route").type)
+    assert A._xy_lists(routes).equals(want)
+
+
+def test_prefetching_and_timing_leave_the_tables_unchanged():
+    from wnm3d_cli.data.astar import STAGES, produce_shard
+    from wnm3d_cli.data.shards import ShardJob
+    from wnm3d_cli.recipe import load_recipe
+
+    recipe = load_recipe("smoke")
+    job = ShardJob(0, 3, 6)
+    timings: dict = {}
+    plain = produce_shard(recipe, job, prefetch=False)
+    overlapped = produce_shard(recipe, job, timings=timings, prefetch=True)
+    assert all(plain[name].equals(overlapped[name]) for name in ("episodes", "frames"))
+    assert set(timings) == set(STAGES) and all(v >= 0 for v in timings.values())
+
+
+def test_training_tasks_share_goals_within_a_group_and_do_not_depend_on_order():
+    from wnm3d_cli.expert import plan_expert
+    from wnm3d_cli.sim import episodes as E
+
+    group = range(E.TRAIN_GOAL_GROUP)
+    tasks = [E.training_task(i, 7) for i in group]
+    assert len({t.scene_id for t in tasks}) == 1 == len({E.training_scene(i, 7) for i in group})
+    assert len({t.goal for t in tasks}) <= E.TRAIN_GOAL_GROUP // 2  # a field serves several tasks
+    assert len({t.start for t in tasks}) == len(tasks)
+    assert all(4.0 <= t.geodesic_m <= 15.0 for t in tasks)
+    assert E.training_scene(E.TRAIN_GOAL_GROUP, 7) == E.training_scene(2 * E.TRAIN_GOAL_GROUP - 1, 7)
+    # groups visit every seen scene once before any scene gets a second group
+    first_cycle = {E.training_scene(g * E.TRAIN_GOAL_GROUP, 7) for g in range(len(E.scene_ids("seen")))}
+    assert first_cycle == set(E.scene_ids("seen"))
+    # a task is a pure function of (index, seed): the same from cold caches, whatever ran before
+    E._group_goals.cache_clear()
+    E._PLANS.clear()
+    assert E.training_task(3, 7) == tasks[3]
+    # the plan the sampler made is the one collection uses, and it is the expert's plan
+    plan = tasks[3].plan()
+    assert plan is tasks[3].plan()
+    fresh = plan_expert(E.load_scene(tasks[3].scene_id), tasks[3].start[:2], tasks[3].goal, E.ExpertConfig(),
+                        start_yaw=tasks[3].start[2])
+    assert np.array_equal(plan.points, fresh.points) and plan.geodesic_m == fresh.geodesic_m

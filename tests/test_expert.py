@@ -157,6 +157,64 @@ def test_geodesic_unreachable_is_inf_and_fields_are_cached():
     assert np.isinf(field.values[20, 15]) and field.values[20, 40] == pytest.approx(0.25)
 
 
+def test_one_move_rule_for_astar_and_the_sweep():
+    # moves() (the sweep's per-cell table) against the rule written out: inside, free, no corner cutting
+    from wnm3d_cli.expert.astar import DC, DR, moves
+
+    grid = np.random.default_rng(3).random((23, 31)) < 0.3
+    table = moves(grid).reshape(grid.shape)
+    for r in range(23):
+        for c in range(31):
+            want = 0
+            for k in range(8):
+                vr, vc = r + DR[k], c + DC[k]
+                inside = 0 <= vr < 23 and 0 <= vc < 31
+                if grid[r, c] or not inside or grid[vr, vc] or (k >= 4 and (grid[vr, c] or grid[r, vc])):
+                    continue
+                want |= 1 << k
+            assert table[r, c] == want, (r, c)
+
+
+def test_heap_pops_like_a_swapping_binary_heap_ties_included():
+    # the hole-moving sifts must leave the layout (so the order of equal keys) of textbook swapping
+    from wnm3d_cli.expert.astar import heap_pop, heap_push
+
+    def push(h, key, val):
+        h.append((key, val))
+        i = len(h) - 1
+        while i > 0 and not h[(i - 1) >> 1][0] <= h[i][0]:
+            h[(i - 1) >> 1], h[i] = h[i], h[(i - 1) >> 1]
+            i = (i - 1) >> 1
+
+    def pop(h):
+        top, last = h[0], h.pop()
+        if h:
+            h[0], i = last, 0
+            while 2 * i + 1 < len(h):
+                child = 2 * i + 1
+                if child + 1 < len(h) and h[child + 1][0] < h[child][0]:
+                    child += 1
+                if h[i][0] <= h[child][0]:
+                    break
+                h[i], h[child] = h[child], h[i]
+                i = child
+        return top
+
+    rng = np.random.default_rng(0)
+    keys, vals = np.empty(512), np.empty(512, dtype=np.int64)
+    ref, size, order = [], 0, 0
+    for step in range(2000):
+        if size and (size >= 500 or rng.random() < 0.45):
+            key, val, size = heap_pop(keys, vals, size)
+            assert (key, val) == pop(ref)
+        else:
+            key = float(rng.integers(0, 6))  # many ties
+            size = heap_push(keys, vals, size, key, order)
+            push(ref, key, order)
+            order += 1
+    assert size == len(ref)
+
+
 # ---------------------------------------------------------------- smoothing, resampling, headings
 
 

@@ -4,25 +4,38 @@ Each task id maps to one training task on a seen scene (never an evaluation epis
 plans, the trajectory is rendered at the backbone resolution with depth and camera pose (what
 `pretrain-geo` needs), and the frames are encoded once. The action targets are not stored: the
 loader derives them from the stored poses at whichever replanning time it samples.
+
+A shard is produced task by task in five stages -- sampling, planning, rendering, encoding, tables
+-- whose seconds a caller may collect (`produce_shard(..., timings=...)`, what the collection
+benchmark prints). Rendering should dominate. Where the renderer has threads of its own (a
+single-process run), the next task is sampled and planned on a helper thread while this one
+renders and encodes: the expert kernels release the GIL, and the content cannot depend on it
+(every stage is a pure function of the task id).
 """
 
 from __future__ import annotations
 
 import functools
+import time
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass
+from typing import Callable, Iterator
 
 import numpy as np
 import pyarrow as pa
 
+from ..expert import ExpertPlan
 from ..recipe import Recipe
-from ..sim.episodes import training_task
-from ..sim.render import Camera, Renderer
+from ..sim.episodes import Episode, prepare_scene, training_task
+from ..sim.render import Camera, Renderer, render_threads
 from ..sim.scene import load_scene
 from . import schema
-from .images import encode_depth_batch, encode_rgb_batch
+from .images import depth_mm, encode_rgb_batch
 from .shards import ShardJob
 
 KIND = "astar"
+STAGES = ("sampling", "planning", "rendering", "encoding", "tables")
 
 
 @dataclass(frozen=True)
@@ -32,16 +45,52 @@ class AstarProducer:
     recipe: Recipe
 
     def __call__(self, job: ShardJob) -> dict[str, pa.Table]:
-        recipe = self.recipe
-        camera = Camera.from_recipe(recipe.sim)
-        episodes: dict[str, list] = {f.name: [] for f in schema.EPISODES}
-        frame_episode, frame_index, frame_pose, images, depths = [], [], [], [], []
-        for task_id in range(job.start, job.stop):
-            task = training_task(task_id, recipe.data.task_seed)
+        return produce_shard(self.recipe, job)
+
+
+class _Clock:
+    """Adds the seconds of each stage, as `timer` counts them, to `timings` (a no-op without one)."""
+
+    def __init__(self, timings: dict[str, float] | None, timer: Callable[[], float] = time.perf_counter):
+        self.timings = timings
+        self.timer = timer
+
+    @contextmanager
+    def __call__(self, stage: str) -> Iterator[None]:
+        if self.timings is None:
+            yield
+            return
+        t0 = self.timer()
+        try:
+            yield
+        finally:
+            self.timings[stage] = self.timings.get(stage, 0.0) + self.timer() - t0
+
+
+def produce_shard(recipe: Recipe, job: ShardJob, timings: dict[str, float] | None = None,
+                  prefetch: bool | None = None, timer: Callable[[], float] = time.perf_counter) -> dict[str, pa.Table]:
+    """The episodes and frames tables of tasks job.start..job.stop-1.
+
+    `timings` (stage -> seconds) accumulates the time of each stage as `timer` counts it (wall
+    clock by default; `time.process_time` counts CPU seconds, what the neighbours' load inflates
+    least, and splits them per stage only without prefetch). `prefetch` overlaps planning the next
+    task with rendering this one (default: when the renderer runs more than one thread).
+    """
+    clock = _Clock(timings, timer)
+    camera = Camera.from_recipe(recipe.sim)
+    if prefetch is None:
+        prefetch = render_threads() > 1
+    episodes: dict[str, list] = {f.name: [] for f in schema.EPISODES}
+    frame_episode, frame_index, frame_pose, images, depths, routes = [], [], [], [], [], []
+    for task_id, task, plan in _planned(recipe, range(job.start, job.stop), clock, prefetch):
+        poses = np.column_stack([plan.points, plan.headings])
+        with clock("rendering"):
+            out = _renderer(task.scene_id, camera).render(poses)
+        with clock("encoding"):
+            images.extend(encode_rgb_batch(out.rgb, recipe.data.image_format, recipe.data.jpeg_quality))
+            depths.append(depth_mm(out.depth))
+        with clock("tables"):
             scene = load_scene(task.scene_id)
-            plan = task.plan(recipe.expert)
-            poses = np.column_stack([plan.points, plan.headings])
-            out = _renderer(scene.scene_id, camera).render(poses)
             episodes["episode_index"].append(task_id)
             episodes["episode_id"].append(task.episode_id)
             episodes["scene_id"].append(scene.scene_id)
@@ -52,12 +101,11 @@ class AstarProducer:
             episodes["geodesic_m"].append(float(plan.geodesic_m))
             episodes["path_length_m"].append(float(plan.length_m))
             episodes["num_frames"].append(len(poses))
-            episodes["route"].append(plan.points.tolist())
+            routes.append(plan.points)
             frame_episode.append(np.full(len(poses), task_id, dtype=np.int64))
             frame_index.append(np.arange(len(poses), dtype=np.int32))
             frame_pose.append(poses)
-            images.extend(encode_rgb_batch(out.rgb, recipe.data.image_format, recipe.data.jpeg_quality))
-            depths.extend(encode_depth_batch(out.depth))
+    with clock("tables"):
         pose_flat = pa.array(np.concatenate(frame_pose).reshape(-1), type=pa.float64())
         frames = pa.Table.from_arrays(
             [
@@ -65,14 +113,69 @@ class AstarProducer:
                 pa.array(np.concatenate(frame_index)),
                 pa.FixedSizeListArray.from_arrays(pose_flat, 3),
                 pa.array(images, type=pa.binary()),
-                pa.array(depths, type=pa.binary()),
+                pa.chunked_array([_fixed_width_binary(d) for d in depths], type=pa.binary()),  # no big copy
             ],
             schema=schema.frames_schema(KIND),
         )
-        return {
+        episodes["route"] = _xy_lists(routes)
+        tables = {
             "episodes": pa.Table.from_pydict(episodes, schema=schema.episodes_schema(KIND)),
             "frames": frames,
         }
+    return tables
+
+
+def _plan_task(recipe: Recipe, task_id: int, clock: _Clock):
+    with clock("sampling"):
+        task = training_task(task_id, recipe.data.task_seed)
+    with clock("planning"):  # the sampler's own plan, unless the recipe's expert differs from the default
+        plan = task.plan(recipe.expert)
+    return task_id, task, plan
+
+
+def _planned(recipe: Recipe, task_ids: range, clock: _Clock, prefetch: bool) -> Iterator[tuple[int, Episode, ExpertPlan]]:
+    """(task id, task, plan) in order; with `prefetch`, task i + 1 is planned while task i is used."""
+    if not prefetch or len(task_ids) < 2:
+        for task_id in task_ids:
+            yield _plan_task(recipe, task_id, clock)
+        return
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="wnm3d-plan") as pool:
+        ahead = pool.submit(_plan_task, recipe, task_ids[0], clock)
+        for nxt in list(task_ids[1:]) + [None]:
+            current = ahead.result()
+            if nxt is not None:
+                ahead = pool.submit(_plan_task, recipe, nxt, clock)
+            yield current
+
+
+def _xy_lists(polylines: list[np.ndarray]) -> pa.Array:
+    """list<[x, y]> values straight from (K, 2) arrays (no Python floats; the same Arrow content)."""
+    lengths = np.array([len(p) for p in polylines], dtype=np.int64)
+    offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int32)
+    flat = np.concatenate(polylines).reshape(-1) if polylines else np.empty(0)
+    xy = pa.FixedSizeListArray.from_arrays(pa.array(flat, type=pa.float64()), 2)
+    return pa.ListArray.from_arrays(pa.array(offsets), xy, type=schema.EPISODES.field("route").type)
+
+
+def _fixed_width_binary(frames: np.ndarray) -> pa.Array:
+    """A binary array with one value per leading row of `frames`, built over its buffer (no per-frame bytes)."""
+    n = len(frames)
+    width = frames[0].nbytes if n else 0
+    if n * width >= 2**31:
+        return pa.array([f.tobytes() for f in frames], type=pa.binary())
+    data = np.ascontiguousarray(frames).view(np.uint8).reshape(-1)
+    offsets = (np.arange(n + 1, dtype=np.int64) * width).astype(np.int32)
+    return pa.Array.from_buffers(pa.binary(), n, [None, pa.py_buffer(offsets), pa.py_buffer(data)])
+
+
+def warm_scene(recipe: Recipe, scene_id: str) -> None:
+    """Build everything a task on `scene_id` needs once per process: sampling tables, dilations, render tables."""
+    prepare_scene(scene_id)
+    scene = load_scene(scene_id)
+    scene.dilated_occupancy(recipe.expert.plan_dilation_px)
+    row, col = np.argwhere(~scene.dilated_occupancy(recipe.sim.agent_dilation_px))[0]
+    pose = np.array([[(col + 0.5) * scene.resolution, (row + 0.5) * scene.resolution, 0.0]])
+    _renderer(scene_id, Camera.from_recipe(recipe.sim)).render(pose)
 
 
 @functools.lru_cache(maxsize=256)

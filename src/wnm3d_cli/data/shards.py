@@ -11,7 +11,7 @@ from __future__ import annotations
 import multiprocessing
 import os
 import sys
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable
@@ -43,7 +43,7 @@ def write_table(path: Path, table: pa.Table, row_group_size: int | None = None) 
             table,
             tmp,
             compression="zstd",
-            compression_level=3,
+            compression_level=1,
             use_dictionary=["scene_id", "map_hash", "instruction", "episode_id"],
             write_statistics=True,
             row_group_size=max(1, row_group_size or table.num_rows),
@@ -85,6 +85,33 @@ def _run_job(produce: Callable[[ShardJob], dict[str, pa.Table]], folder: Path, j
     return job
 
 
+def _write_job(folder: Path, job: ShardJob, tables: dict[str, pa.Table]) -> ShardJob:
+    write_shard(folder, job.index, tables)
+    return job
+
+
+def _run_in_process(produce: Callable[[ShardJob], dict[str, pa.Table]], folder: Path, jobs: list[ShardJob],
+                    on_done: Callable[[ShardJob], None]) -> None:
+    """Shard k is compressed, written and fsynced on a helper thread while shard k + 1 is produced.
+
+    Parquet encoding releases the GIL and fsync waits on the disk, so this hides most of the
+    writing; at most two shards' tables are held. A shard still commits only once fully written.
+    """
+    if len(jobs) <= 1:
+        for job in jobs:
+            on_done(_run_job(produce, folder, job))
+        return
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="wnm3d-write") as writer:
+        pending = None
+        for job in jobs:
+            tables = produce(job)
+            if pending is not None:
+                on_done(pending.result())
+            pending = writer.submit(_write_job, folder, job, tables)
+            del tables
+        on_done(pending.result())
+
+
 def _single_threaded_worker() -> None:
     """Pool workers share the machine's cores: one compute thread each, or OpenMP spin-waits thrash.
 
@@ -120,8 +147,7 @@ def run_jobs(
     """Produce and write `jobs`, in this process (workers <= 1) or a spawn-started process pool."""
     jobs = list(jobs)
     if workers <= 1 or len(jobs) <= 1:
-        for job in jobs:
-            on_done(_run_job(produce, folder, job))
+        _run_in_process(produce, folder, jobs, on_done)
         return
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx,

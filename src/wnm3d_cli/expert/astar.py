@@ -18,18 +18,23 @@ DR = np.array([-1, 1, 0, 0, -1, -1, 1, 1], dtype=np.int64)
 DC = np.array([0, 0, -1, 1, -1, 1, -1, 1], dtype=np.int64)
 
 
+# A binary min-heap of (key, value) in two arrays. The sifts move a hole instead of swapping: the
+# same comparisons and the same final layout as swapping, so the same pop order on ties (what keeps
+# plans and fields bit-identical), with half the memory traffic.
+
+
 @njit(cache=True)
 def heap_push(keys, vals, size, key, val):
     i = size
-    keys[i] = key
-    vals[i] = val
     while i > 0:
         parent = (i - 1) >> 1
-        if keys[parent] <= keys[i]:
+        if keys[parent] <= key:
             break
-        keys[parent], keys[i] = keys[i], keys[parent]
-        vals[parent], vals[i] = vals[i], vals[parent]
+        keys[i] = keys[parent]
+        vals[i] = vals[parent]
         i = parent
+    keys[i] = key
+    vals[i] = val
     return size + 1
 
 
@@ -38,8 +43,8 @@ def heap_pop(keys, vals, size):
     key = keys[0]
     val = vals[0]
     size -= 1
-    keys[0] = keys[size]
-    vals[0] = vals[size]
+    last_key = keys[size]
+    last_val = vals[size]
     i = 0
     while True:
         left = 2 * i + 1
@@ -47,20 +52,46 @@ def heap_pop(keys, vals, size):
             break
         right = left + 1
         child = right if right < size and keys[right] < keys[left] else left
-        if keys[i] <= keys[child]:
+        if last_key <= keys[child]:
             break
-        keys[child], keys[i] = keys[i], keys[child]
-        vals[child], vals[i] = vals[i], vals[child]
+        keys[i] = keys[child]
+        vals[i] = vals[child]
         i = child
+    keys[i] = last_key
+    vals[i] = last_val
     return key, val, size
 
 
-@njit(cache=True)
-def diagonal_ok(grid, r, c, k):
-    """Whether the move from (r, c) along neighbour k is allowed (no corner cutting)."""
-    if k < 4:
-        return True
-    return not grid[r + DR[k], c] and not grid[r, c + DC[k]]
+@njit(cache=True, inline="always")
+def allowed_moves(grid, r, c):
+    """Bit k set when the move from free cell (r, c) to its neighbour k is allowed.
+
+    Allowed: inside the map, onto a free cell, and for a diagonal, both cells sharing the corner
+    free (no corner cutting). The one move rule of A* and of the geodesic sweep.
+    """
+    rows, cols = grid.shape
+    mask = 0
+    for k in range(8):
+        vr = r + DR[k]
+        vc = c + DC[k]
+        if vr < 0 or vc < 0 or vr >= rows or vc >= cols or grid[vr, vc]:
+            continue
+        if k >= 4 and (grid[vr, c] or grid[r, vc]):
+            continue
+        mask |= 1 << k
+    return mask
+
+
+@njit(cache=True, nogil=True)
+def moves(grid):
+    """`allowed_moves` of every free cell (flat; 0 on blocked cells), for whole-map sweeps."""
+    rows, cols = grid.shape
+    out = np.zeros(rows * cols, dtype=np.uint8)
+    for r in range(rows):
+        for c in range(cols):
+            if not grid[r, c]:
+                out[r * cols + c] = allowed_moves(grid, r, c)
+    return out
 
 
 @njit(cache=True)
@@ -70,7 +101,7 @@ def _octile(r, c, gr, gc):
     return (SQRT2 - 1.0) * min(dr, dc) + max(dr, dc)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def astar(grid, sr, sc, gr, gc):
     """Shortest 8-connected path of cells from (sr, sc) to (gr, gc) as (K, 2) rows/cols.
 
@@ -99,21 +130,18 @@ def astar(grid, sr, sc, gr, gc):
             break
         ur = u // cols
         uc = u - ur * cols
+        mask = allowed_moves(grid, ur, uc)
         for k in range(8):
-            vr = ur + DR[k]
-            vc = uc + DC[k]
-            if vr < 0 or vc < 0 or vr >= rows or vc >= cols or grid[vr, vc]:
+            if not (mask >> k) & 1:
                 continue
-            if not diagonal_ok(grid, ur, uc, k):
-                continue
-            v = vr * cols + vc
+            v = u + DR[k] * cols + DC[k]
             if closed[v]:
                 continue
             cand = g[u] + (1.0 if k < 4 else SQRT2)
             if cand < g[v]:
                 g[v] = cand
                 parent[v] = u
-                size = heap_push(keys, vals, size, cand + _octile(vr, vc, gr, gc) - tie * cand, v)
+                size = heap_push(keys, vals, size, cand + _octile(ur + DR[k], uc + DC[k], gr, gc) - tie * cand, v)
     if not closed[goal]:
         return np.empty((0, 2), dtype=np.int64), np.inf
     count = 1

@@ -15,6 +15,7 @@ than that, or in a region with no route to the goal, the distance is `inf` -- ne
 
 from __future__ import annotations
 
+import threading
 from collections import OrderedDict
 from dataclasses import dataclass
 
@@ -23,7 +24,7 @@ from numba import njit
 
 from ..sim.motion import segment_hit
 from ..sim.scene import AGENT_DILATION_PX, Scene
-from .astar import DC, DR, diagonal_ok, heap_pop, heap_push
+from .astar import DC, DR, SQRT2, heap_pop, heap_push, moves
 
 SNAP_RADIUS_PX = 6  # how far a blocked query point may be pulled onto free floor
 CACHE_SIZE = 64  # fields kept (about 0.7 MB each on a benchmark scene)
@@ -59,11 +60,13 @@ def _nearest_free(grid, r0, c0, u, v, radius, g):
     return best
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _sweep(grid, su, sv, g0, sr, sc):
     """Any-angle Dijkstra from the source point (su, sv) lying in free cell (sr, sc); pixel units."""
     rows, cols = grid.shape
     n = rows * cols
+    allowed = moves(grid)
+    step = DR * cols + DC
     g = np.full(n, np.inf)
     parent = np.full(n, _NO_PARENT, dtype=np.int64)
     closed = np.zeros(n, dtype=np.bool_)
@@ -80,28 +83,23 @@ def _sweep(grid, su, sv, g0, sr, sc):
             continue
         ur = u // cols
         uc = u - ur * cols
-        uu = uc + 0.5
-        uv = ur + 0.5
+        mask = allowed[u]
         p = parent[u]
         if p == _SOURCE:
             pu, pv = su, sv
         else:
             pr = p // cols
             pu, pv = p - pr * cols + 0.5, pr + 0.5
-        if not _los(grid, pu, pv, uu, uv):
+        if not segment_hit(grid, pu, pv, uc + 0.5, ur + 0.5) > 1.0:
             # the optimistic parent is not visible: take the best closed neighbour (Lazy Theta*)
             best = np.inf
             best_n = _NO_PARENT
             for k in range(8):
-                wr = ur + DR[k]
-                wc = uc + DC[k]
-                if wr < 0 or wc < 0 or wr >= rows or wc >= cols or grid[wr, wc]:
+                if not (mask >> k) & 1:
                     continue
-                if not diagonal_ok(grid, ur, uc, k):
-                    continue
-                w = wr * cols + wc
+                w = u + step[k]
                 if closed[w]:
-                    cand = g[w] + (1.0 if k < 4 else np.sqrt(2.0))
+                    cand = g[w] + (1.0 if k < 4 else SQRT2)
                     if cand < best:
                         best = cand
                         best_n = w
@@ -113,16 +111,12 @@ def _sweep(grid, su, sv, g0, sr, sc):
         closed[u] = True
         gp = g0 if p == _SOURCE else g[p]
         for k in range(8):
-            vr = ur + DR[k]
-            vc = uc + DC[k]
-            if vr < 0 or vc < 0 or vr >= rows or vc >= cols or grid[vr, vc]:
+            if not (mask >> k) & 1:
                 continue
-            if not diagonal_ok(grid, ur, uc, k):
-                continue
-            v = vr * cols + vc
+            v = u + step[k]
             if closed[v]:
                 continue
-            cand = gp + np.hypot(vc + 0.5 - pu, vr + 0.5 - pv)
+            cand = gp + np.hypot(uc + DC[k] + 0.5 - pu, ur + DR[k] + 0.5 - pv)
             if cand < g[v]:
                 g[v] = cand
                 parent[v] = p
@@ -130,7 +124,7 @@ def _sweep(grid, su, sv, g0, sr, sc):
     return g, parent
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _query(grid, g, parent, su, sv, g0, pts, snap_radius):
     """Distances (pixel units) from each (u, v) point to the source; inf when unreachable."""
     rows, cols = grid.shape
@@ -216,20 +210,23 @@ class GeodesicField:
 
 
 _CACHE: OrderedDict = OrderedDict()
+_CACHE_LOCK = threading.Lock()  # a collection plans on a helper thread while another renders
 
 
 def geodesic_field(scene: Scene, goal_xy, dilation_px: int = AGENT_DILATION_PX) -> GeodesicField:
     """The (cached) geodesic field to `goal_xy` in `scene`; a blocked goal snaps like a query point."""
     goal = np.asarray(goal_xy, dtype=np.float64).reshape(2)
     key = (scene.map_hash, scene.shape, scene.resolution, int(dilation_px), round(float(goal[0]), 6), round(float(goal[1]), 6))
-    field = _CACHE.get(key)
-    if field is not None:
-        _CACHE.move_to_end(key)
-        return field
+    with _CACHE_LOCK:
+        field = _CACHE.get(key)
+        if field is not None:
+            _CACHE.move_to_end(key)
+            return field
     field = _compute(scene, goal, int(dilation_px))
-    _CACHE[key] = field
-    if len(_CACHE) > CACHE_SIZE:
-        _CACHE.popitem(last=False)
+    with _CACHE_LOCK:
+        _CACHE[key] = field
+        while len(_CACHE) > CACHE_SIZE:
+            _CACHE.popitem(last=False)
     return field
 
 

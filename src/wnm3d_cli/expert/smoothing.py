@@ -29,7 +29,7 @@ def _free(grid, a, b):
     return segment_hit(grid, a[0], a[1], b[0], b[1]) > 1.0
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def shortcut(grid, pts):
     """Greedy line-of-sight pruning of a (N, 2) polyline; the result keeps both endpoints."""
     n = pts.shape[0]
@@ -53,7 +53,7 @@ def shortcut(grid, pts):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def densify(pts, step):
     """Insert evenly spaced points so no segment is longer than `step`; original vertices stay."""
     n = pts.shape[0]
@@ -76,7 +76,7 @@ def densify(pts, step):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def smooth(grid, pts, window, passes):
     """Collision-checked moving-average smoothing; endpoints fixed, windows shrink near the ends."""
     out = pts.copy()
@@ -109,7 +109,7 @@ def smooth(grid, pts, window, passes):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def resample_chords(pts, spacing, grid, check):
     """Points along the polyline at straight-line distance `spacing` from one another.
 

@@ -11,6 +11,14 @@ Lengths: each index aims at a target geodesic length from a golden-ratio sequenc
 [4, 15] m, so every prefix of a split (the first 8, 100 or 1000 episodes) spreads evenly from a
 few metres to about 15 m, like Room-to-Room paths; the minimum stays clearly above the 3 m
 success distance.
+
+Training tasks (:func:`training_task`) come in groups of `TRAIN_GOAL_GROUP` consecutive indices
+that share a scene and a sequence of candidate goals: a task takes the first goal of its group's
+sequence with floor near its target length (the window widening with each goal tried). A goal's
+geodesic field -- one any-angle sweep, once the dominant cost of collecting a demonstration --
+then serves the whole group (fewer sweeps per task: 1.3 without groups), while each task keeps
+its own target length, start, heading and instruction. Groups visit the seen scenes in cycles of
+a seeded permutation, so every scene gets a group before any gets a second. The official splits keep one goal per episode (:func:`sample_episode`, frozen).
 """
 
 from __future__ import annotations
@@ -21,12 +29,15 @@ import hashlib
 import io
 import json
 import math
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING, Iterable, Sequence
 
 import numpy as np
+from numba import njit
 from scipy import ndimage
 
 from ..errors import UserError
@@ -46,6 +57,12 @@ GOAL_LANDMARK_M = 1.2  # goals this close to a landmark are preferred (the stop 
 LANDMARK_PREFERENCE = 6.0  # sampling weight of such goals relative to others
 ATTEMPTS = 24
 COINCIDE_M = 1.0  # a training task this close (start and goal) to an evaluation episode coincides
+# consecutive training tasks sharing a scene and a goal sequence: larger groups sweep less (one
+# field serves more tasks) but repeat goals more and, in a small task set, reach fewer scenes
+# (the first 120 * G tasks visit every seen scene once per G-task group). 4 keeps the cpu
+# recipe's 800 tasks on all 120 seen scenes; 16 would leave 70 of them unseen in training.
+TRAIN_GOAL_GROUP = 4
+_REDRAWS_PER_GOAL = 4  # coincidence redraws of a training task before it moves on to the next goal
 _GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
 _SPLIT_DIR = "splits"
 
@@ -95,11 +112,32 @@ class Episode:
         )
 
 
-@functools.lru_cache(maxsize=128)
+_PLANS: "OrderedDict[tuple[Episode, ExpertConfig], ExpertPlan]" = OrderedDict()
+_PLANS_KEEP = 128
+_PLANS_LOCK = threading.Lock()
+
+
 def _plan(episode: Episode, cfg: ExpertConfig) -> "ExpertPlan":
+    """The expert plan of `episode` (cached; the sampler leaves the plan it made while checking it)."""
+    key = (episode, cfg)
+    with _PLANS_LOCK:
+        plan = _PLANS.get(key)
+        if plan is not None:
+            _PLANS.move_to_end(key)
+            return plan
     from ..expert import plan_expert
 
-    return plan_expert(episode.scene(), episode.start[:2], episode.goal, cfg, start_yaw=episode.start[2])
+    plan = plan_expert(episode.scene(), episode.start[:2], episode.goal, cfg, start_yaw=episode.start[2])
+    _remember_plan(episode, cfg, plan)
+    return plan
+
+
+def _remember_plan(episode: Episode, cfg: ExpertConfig, plan: "ExpertPlan") -> None:
+    with _PLANS_LOCK:
+        _PLANS[(episode, cfg)] = plan
+        _PLANS.move_to_end((episode, cfg))
+        while len(_PLANS) > _PLANS_KEEP:
+            _PLANS.popitem(last=False)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -139,38 +177,100 @@ def _round_pose(xy, yaw=None):
 def sample_episode(scene_id: str, split: str, episode_id: str, namespace: str, index: int,
                    attempt: int = 0) -> Episode:
     """The episode of a (namespace, index) seed in `scene_id`; deterministic, independent of order."""
-    from ..expert import Unreachable, geodesic_field, plan_expert
-
     scene = load_scene(scene_id)
     rc, xy, weight = _candidates(scene_id)
-    lo, hi = LENGTH_RANGE_M
     target = target_length(index)
-    cfg = ExpertConfig()
     rng = np.random.default_rng(_seed(namespace, index, attempt))
     for trial in range(ATTEMPTS):
-        window = LENGTH_WINDOW_M * (1 + trial // 3)  # a small scene may lack pairs at exactly this length
         # the goal first (preferring cells by a landmark), then a start at the target distance from it:
         # one geodesic sweep per trial, and it is the very field the metrics measure NE and SPL with
-        goal_xy = xy[int(rng.choice(len(xy), p=weight / weight.sum()))]
-        goal = _round_pose(goal_xy)
-        field = geodesic_field(scene, goal, dilation_px=AGENT_DILATION_PX)
-        to_goal = field.values[rc[:, 0], rc[:, 1]]
-        ok = np.isfinite(to_goal) & (np.abs(to_goal - target) <= window)
-        ok &= (to_goal >= lo + 0.1) & (to_goal <= hi - 0.1)
-        if not ok.any():
-            continue
-        choices = np.flatnonzero(ok)
-        start = _round_pose(xy[int(choices[int(rng.integers(len(choices)))])], rng.uniform(-np.pi, np.pi))
-        geodesic = float(field.distance(np.asarray(start[:2])))
-        if not (lo <= geodesic <= hi):
-            continue
-        try:
-            plan = plan_expert(scene, start[:2], goal, cfg, start_yaw=start[2])
-        except Unreachable:
-            continue
-        instruction = generate_instruction(scene, plan.route, start[2], rng)
-        return Episode(episode_id, split, scene_id, start, goal, round(geodesic, 3), instruction)  # type: ignore[arg-type]
+        goal = _round_pose(xy[int(rng.choice(len(xy), p=weight / weight.sum()))])
+        episode = _try_start(scene, split, episode_id, goal, target, _window(trial), rng)
+        if episode is not None:
+            return episode
     raise RuntimeError(f"no episode found for {namespace}/{index} in {scene_id} after {ATTEMPTS} trials")
+
+
+def _window(trial: int) -> float:
+    return LENGTH_WINDOW_M * (1 + trial // 3)  # a small scene may lack pairs at exactly this length
+
+
+_COINCIDENT = "coincident"  # _try_start's answer for a start-goal pair too close to one to avoid
+
+
+def _try_start(scene: Scene, split: str, episode_id: str, goal: tuple, target: float, window: float,
+               rng: np.random.Generator, avoid: Sequence[Episode] = ()) -> Episode | str | None:
+    """A start at about `target` metres from `goal`, planned and described; None when there is none.
+
+    Draws from `rng` only once the goal has floor at the target length (the frozen splits rely on
+    this order of draws). A pair that `coincides` with an episode of `avoid` is answered with
+    `_COINCIDENT` before any planning."""
+    from ..expert import Unreachable, plan_expert
+
+    lo, hi = LENGTH_RANGE_M
+    _, xy, _ = _candidates(scene.scene_id)
+    field, to_goal = _goal_distances(scene, goal)
+    choices = _band(to_goal, float(target), float(window), lo + 0.1, hi - 0.1)
+    if not len(choices):
+        return None
+    start = _round_pose(xy[int(choices[int(rng.integers(len(choices)))])], rng.uniform(-np.pi, np.pi))
+    geodesic = float(field.distance(np.asarray(start[:2])))
+    if not (lo <= geodesic <= hi):
+        return None
+    if avoid:
+        pair = Episode(episode_id, split, scene.scene_id, start, goal, round(geodesic, 3), "")  # type: ignore[arg-type]
+        if any(coincides(pair, ep) for ep in avoid):
+            return _COINCIDENT
+    cfg = ExpertConfig()
+    try:
+        plan = plan_expert(scene, start[:2], goal, cfg, start_yaw=start[2])
+    except Unreachable:
+        return None
+    instruction = generate_instruction(scene, plan.route, start[2], rng)
+    episode = Episode(episode_id, split, scene.scene_id, start, goal, round(geodesic, 3), instruction)  # type: ignore[arg-type]
+    _remember_plan(episode, cfg, plan)  # Episode.plan() would recompute exactly this
+    return episode
+
+
+@njit(cache=True, nogil=True)
+def _band(to_goal, target, window, lo, hi):
+    """Indices i (ascending) with finite to_goal[i], |to_goal[i] - target| <= window and lo <= to_goal[i] <= hi.
+
+    One pass instead of six array temporaries; element for element the numpy expression
+    `isfinite(d) & (abs(d - target) <= window) & (d >= lo) & (d <= hi)` it replaced."""
+    out = np.empty(to_goal.shape[0], dtype=np.int64)
+    count = 0
+    for i in range(to_goal.shape[0]):
+        d = to_goal[i]
+        if np.isfinite(d) and abs(d - target) <= window and d >= lo and d <= hi:
+            out[count] = i
+            count += 1
+    return out[:count]
+
+
+_DISTANCES: "OrderedDict[tuple, tuple]" = OrderedDict()
+_DISTANCES_LOCK = threading.Lock()
+
+
+def _goal_distances(scene: Scene, goal: tuple):
+    """(field, metres from every sampling candidate to `goal`): shared by the tasks of a goal group."""
+    from ..expert import geodesic_field
+
+    field = geodesic_field(scene, goal, dilation_px=AGENT_DILATION_PX)
+    key = (scene.scene_id, scene.map_hash, goal)
+    with _DISTANCES_LOCK:
+        hit = _DISTANCES.get(key)
+        if hit is not None and hit[0] is field:
+            _DISTANCES.move_to_end(key)
+            return hit
+    rc, _, _ = _candidates(scene.scene_id)
+    to_goal = field.values_px.reshape(field.grid.shape)[rc[:, 0], rc[:, 1]] * field.resolution
+    to_goal.setflags(write=False)
+    with _DISTANCES_LOCK:
+        _DISTANCES[key] = (field, to_goal)
+        while len(_DISTANCES) > 16:
+            _DISTANCES.popitem(last=False)
+    return field, to_goal
 
 
 def generate_episode(split: str, index: int) -> Episode:
@@ -278,14 +378,77 @@ def training_task(index: int, seed: int) -> Episode:
     """Training task `index` of the task set `seed`: seen scenes, never coinciding with a seen-split episode."""
     if index < 0:
         raise UserError(f"training task index must be non-negative, got {index}")
-    ids = scene_ids("seen")
-    scene_id = ids[int(np.random.default_rng(_seed(f"train/{seed}/scene", index)).integers(len(ids)))]
+    group = index // TRAIN_GOAL_GROUP
+    scene_id = training_scene(index, seed)
     evaluation = _seen_by_scene().get(scene_id, ())
     for attempt in range(64):
-        task = sample_episode(scene_id, TRAIN_SPLIT, f"{TRAIN_SPLIT}-{seed}-{index:06d}", f"train/{seed}", index, attempt)
-        if not any(coincides(task, ep) for ep in evaluation):
-            return task
+        task = _training_candidate(scene_id, seed, group, index, attempt, evaluation)
+        if task is not _COINCIDENT:
+            return task  # type: ignore[return-value]
     raise RuntimeError(f"training task {index} (seed {seed}) keeps coinciding with evaluation episodes")
+
+
+def training_scene(index: int, seed: int) -> str:
+    """The seen scene of training task `index` (shared by its goal group)."""
+    ids = scene_ids("seen")
+    cycle, position = divmod(index // TRAIN_GOAL_GROUP, len(ids))
+    order = np.random.default_rng(_seed(f"train/{seed}/scenes", cycle)).permutation(len(ids))
+    return ids[int(order[position])]
+
+
+def prepare_scene(scene_id: str) -> None:
+    """Build the per-scene tables task sampling uses (scene raster, candidates, dilations) once per process."""
+    scene = load_scene(scene_id)
+    _candidates(scene_id)
+    scene.dilated_occupancy(AGENT_DILATION_PX)
+    scene.dilated_occupancy(ExpertConfig().plan_dilation_px)
+
+
+def _training_candidate(scene_id: str, seed: int, group: int, index: int, attempt: int,
+                        avoid: Sequence[Episode]) -> Episode | str:
+    """Like :func:`sample_episode`, but trial k uses goal k of the group's shared goal sequence.
+
+    A redrawn candidate (`attempt` > 0: the last one coincided with an episode of `avoid`) first
+    tries other starts for the same goals, and every `_REDRAWS_PER_GOAL` attempts skips a goal,
+    since a goal with floor at the target length only in one small corner can keep coinciding."""
+    scene = load_scene(scene_id)
+    goals = _group_goals(scene_id, seed, group)
+    rng = np.random.default_rng(_seed(f"train/{seed}", index, attempt))
+    episode_id = f"{TRAIN_SPLIT}-{seed}-{index:06d}"
+    target = target_length(index)
+    skip = attempt // _REDRAWS_PER_GOAL
+    for trial in range(ATTEMPTS):
+        # the window widens with every goal tried (each costs a sweep): lengths stay spread over
+        # LENGTH_RANGE_M, just not matched to the target as tightly as the official splits'
+        window = LENGTH_WINDOW_M * (1 + trial)
+        episode = _try_start(scene, TRAIN_SPLIT, episode_id, goals.get(skip + trial), target, window, rng, avoid)
+        if episode is not None:
+            return episode  # an Episode, or _COINCIDENT: the caller redraws with the next attempt
+    raise RuntimeError(f"no training task found for {seed}/{index} in {scene_id} after {ATTEMPTS} trials")
+
+
+class _GoalSequence:
+    """Goals drawn one after another from a group's own generator: goal k is the same whoever asks first."""
+
+    def __init__(self, scene_id: str, seed: int, group: int):
+        self.scene_id = scene_id
+        self._rng = np.random.default_rng(_seed(f"train/{seed}/goals", group))
+        self._goals: list[tuple] = []
+        self._lock = threading.Lock()
+
+    def get(self, k: int) -> tuple:
+        with self._lock:
+            if len(self._goals) <= k:
+                _, xy, weight = _candidates(self.scene_id)
+                p = weight / weight.sum()
+                while len(self._goals) <= k:
+                    self._goals.append(_round_pose(xy[int(self._rng.choice(len(xy), p=p))]))
+            return self._goals[k]
+
+
+@functools.lru_cache(maxsize=64)
+def _group_goals(scene_id: str, seed: int, group: int) -> _GoalSequence:
+    return _GoalSequence(scene_id, seed, group)
 
 
 def training_tasks(n: int, seed: int) -> list[Episode]:
