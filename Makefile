@@ -1,44 +1,72 @@
 # wnm3d: the curriculum as restartable file targets; `make help` lists them.
 # Every target is a file its step writes last (a dataset's meta/info.json, a checkpoint's
-# final/config.json, a result's metrics.json), so an interrupted chain reruns only what is missing.
+# final/config.json, a result's metrics.json, the report's REPORT.md), so an interrupted chain
+# reruns only what is missing, and each command resumes its own half-done work.
 SHELL := bash
 .SHELLFLAGS := -eu -o pipefail -c
 .DELETE_ON_ERROR:
 .SECONDARY:
-MAKEFLAGS += --no-builtin-rules
+MAKEFLAGS += --no-builtin-rules --no-print-directory
 
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 WNM3D := $(BIN)/wnm3d
+STAMP := $(VENV)/.installed
 RECIPE ?= smoke
 VARIANT ?= 3d
 SEED ?= 1140
 WORKERS ?= 2
+# Torch threads per step. Results depend on the thread count (float reduction order), so it is
+# fixed here rather than left to the machine; `curriculum` runs JOBS independent steps side by side.
+THREADS ?= 1
+JOBS ?= 2
 
-RUN := runs/$(RECIPE)
+# how each step is launched: e.g. LAUNCH="$(BIN)/torchrun --nproc_per_node 8 -m wnm3d_cli.cli" on a GPU node
+LAUNCH ?= $(WNM3D)
+STEP = OMP_NUM_THREADS=$(THREADS) $(LAUNCH)
+
+RUNS ?= runs
+RUN ?= $(RUNS)/$(RECIPE)
 DATA := $(RUN)/data
 CKPT := $(RUN)/ckpt
 RES := $(RUN)/results
 R := --recipe $(RECIPE)
 
-.PHONY: help setup test bench stage1 stage2 eval baselines curriculum clean-run
+VARIANTS := 3d 2d
+CONFIGS := stage1 stage2 stage1grpo stage3
+AGENTS := random forward oracle
+SPLITS := seen unseen
+# metrics files of a variant ($1) and configuration ($2) on both splits
+metrics = $(foreach s,$(SPLITS),$(RES)/$(1)/$(2)/$(s)/metrics.json)
+BASELINE_METRICS := $(foreach a,$(AGENTS),$(foreach s,$(SPLITS),$(RES)/baselines/$(a)/$(s)/metrics.json))
+ABLATION_METRICS := $(foreach v,$(VARIANTS),$(foreach c,$(CONFIGS),$(call metrics,$(v),$(c)))) $(BASELINE_METRICS)
+
+.PHONY: help setup test bench stage1 stage2 stage3 stage1grpo baselines eval ablation report curriculum clean-run
 
 help: ## List the targets with one line each
 	@grep -E '^[a-zA-Z0-9_-]+:.*## ' $(MAKEFILE_LIST) | sed -E 's/^([^:]+):.*## (.*)/\1\t\2/' | expand -t 14
+	@echo "Variables: RECIPE=$(RECIPE) (smoke, cpu, paper) VARIANT=$(VARIANT) SEED=$(SEED) WORKERS=$(WORKERS)" \
+		"THREADS=$(THREADS) JOBS=$(JOBS) RUN=$(RUN) LAUNCH=$(LAUNCH)"
 
-$(WNM3D): pyproject.toml
+# ---- the virtualenv: bootstrapped when missing; `make setup` reinstalls after pyproject.toml changes ----
+
+$(WNM3D):
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q -e '.[test]'
+	@touch $(STAMP) $@
+
+$(STAMP): pyproject.toml | $(WNM3D)
+	$(BIN)/pip install -q -e '.[test]'
 	@touch $@
 
-setup: $(WNM3D) ## Create .venv/ and install wnm3d with its test extras
+setup: $(STAMP) ## Create .venv/ and install wnm3d with its test extras (again when pyproject.toml changed)
 
-test: $(WNM3D) ## Run the test suite (sets up first if needed)
+test: $(STAMP) ## Run the test suite, the end-to-end curriculum included (sets up first if needed)
 	$(BIN)/pytest
 
-bench: $(WNM3D) ## Print the benchmark figures (rendering, planning, model throughput)
+bench: | $(WNM3D) ## Print the benchmark figures (rendering, planning, model throughput)
 	$(WNM3D) bench render --resolution 64x128 --batch 64 --json
 	$(WNM3D) bench render --resolution 160x320 --batch 64 --json
 	$(WNM3D) bench expert --json
@@ -47,45 +75,78 @@ bench: $(WNM3D) ## Print the benchmark figures (rendering, planning, model throu
 # ---- data and frozen encoders (shared by both variants) ----------------------------------------
 
 $(DATA)/astar/meta/info.json: | $(WNM3D)
-	$(WNM3D) collect-astar $(R) --out $(DATA)/astar --workers $(WORKERS)
+	$(STEP) collect-astar $(R) --out $(DATA)/astar --workers $(WORKERS)
 
 $(CKPT)/vae/final/config.json: $(DATA)/astar/meta/info.json
-	$(WNM3D) pretrain-vae $(R) --data $(DATA)/astar --out $(CKPT)/vae
+	$(STEP) pretrain-vae $(R) --data $(DATA)/astar --out $(CKPT)/vae
 
 $(CKPT)/geometry/final/config.json: $(DATA)/astar/meta/info.json
-	$(WNM3D) pretrain-geo $(R) --data $(DATA)/astar --out $(CKPT)/geometry
+	$(STEP) pretrain-geo $(R) --data $(DATA)/astar --out $(CKPT)/geometry
 
 # ---- Stage I and II per variant -----------------------------------------------------------------
 
 $(CKPT)/%/stage1/final/config.json: $(DATA)/astar/meta/info.json $(CKPT)/vae/final/config.json $(CKPT)/geometry/final/config.json
-	$(WNM3D) sft $(R) --variant $* --data $(DATA)/astar --out $(CKPT)/$*/stage1 --vae $(CKPT)/vae --geometry $(CKPT)/geometry
+	$(STEP) sft $(R) --variant $* --data $(DATA)/astar --out $(CKPT)/$*/stage1 --vae $(CKPT)/vae --geometry $(CKPT)/geometry
 
 $(DATA)/%/dagger1/meta/info.json: $(CKPT)/%/stage1/final/config.json
-	$(WNM3D) dagger-collect $(R) --policy $(CKPT)/$*/stage1 --out $(DATA)/$*/dagger1 --workers $(WORKERS)
+	$(STEP) dagger-collect $(R) --variant $* --policy $(CKPT)/$*/stage1 --out $(DATA)/$*/dagger1 --workers $(WORKERS)
 
 $(CKPT)/%/stage2/final/config.json: $(CKPT)/%/stage1/final/config.json $(DATA)/%/dagger1/meta/info.json
-	$(WNM3D) sft $(R) --variant $* --init $(CKPT)/$*/stage1 --data $(DATA)/$*/dagger1 --out $(CKPT)/$*/stage2
+	$(STEP) sft $(R) --variant $* --init $(CKPT)/$*/stage1 --data $(DATA)/$*/dagger1 --out $(CKPT)/$*/stage2
 
-# ---- closed-loop evaluation: results/<variant>/<stage>/<split>/metrics.json ----------------------
+# ---- Stage III per variant: records of the policy it starts from, a flow ridge fitted on them -----
+# The full curriculum recollects records with the Stage-II policy; the ablation's A* SFT -> DanceGRPO
+# reuses the Stage-I collection that DAgger-SFT trained on (the paper's matched data source).
+
+$(DATA)/%/records2/meta/info.json: $(CKPT)/%/stage2/final/config.json
+	$(STEP) dagger-collect $(R) --variant $* --policy $(CKPT)/$*/stage2 --out $(DATA)/$*/records2 --workers $(WORKERS)
+
+$(DATA)/%.ridge.json: $(DATA)/%/meta/info.json
+	$(STEP) fit-flow-ridge $(R) --data $(DATA)/$* --out $@
+
+$(CKPT)/%/stage3/final/config.json: $(CKPT)/%/stage2/final/config.json $(DATA)/%/records2/meta/info.json $(DATA)/%/records2.ridge.json
+	$(STEP) grpo $(R) --variant $* --init $(CKPT)/$*/stage2 --data $(DATA)/$*/records2 \
+		--flow-ridge $(DATA)/$*/records2.ridge.json --out $(CKPT)/$*/stage3
+
+$(CKPT)/%/stage1grpo/final/config.json: $(CKPT)/%/stage1/final/config.json $(DATA)/%/dagger1/meta/info.json $(DATA)/%/dagger1.ridge.json
+	$(STEP) grpo $(R) --variant $* --init $(CKPT)/$*/stage1 --data $(DATA)/$*/dagger1 \
+		--flow-ridge $(DATA)/$*/dagger1.ridge.json --out $(CKPT)/$*/stage1grpo
+
+# ---- closed-loop evaluation: results/<variant>/<config>/<split>/metrics.json ---------------------
+
+# part N of the stem: <variant>/<config>/<split> or <agent>/<split>
+part = $(word $(1),$(subst /, ,$*))
 
 .SECONDEXPANSION:
-$(RES)/%/metrics.json: $$(CKPT)/$$(word 1,$$(subst /, ,$$*))/$$(word 2,$$(subst /, ,$$*))/final/config.json
-	$(WNM3D) evaluate $(R) --policy $(CKPT)/$(word 1,$(subst /, ,$*))/$(word 2,$(subst /, ,$*)) \
-		--split $(word 3,$(subst /, ,$*)) --seed $(SEED) --out $(RES)/$*
+$(RES)/%/metrics.json: $$(CKPT)/$$(call part,1)/$$(call part,2)/final/config.json
+	$(STEP) evaluate $(R) --variant $(call part,1) --policy $(CKPT)/$(call part,1)/$(call part,2) \
+		--split $(call part,3) --seed $(SEED) --out $(RES)/$*
 
 $(RES)/baselines/%/metrics.json: | $(WNM3D)
-	$(WNM3D) evaluate $(R) --agent $(word 1,$(subst /, ,$*)) --split $(word 2,$(subst /, ,$*)) --seed $(SEED) --out $(RES)/baselines/$*
+	$(STEP) evaluate $(R) --agent $(call part,1) --split $(call part,2) --seed $(SEED) --out $(RES)/baselines/$*
 
-SPLITS := seen unseen
-stage1: $(foreach s,$(SPLITS),$(RES)/$(VARIANT)/stage1/$(s)/metrics.json) ## Stage I (A* SFT) for VARIANT and its seen/unseen metrics
-stage2: $(foreach s,$(SPLITS),$(RES)/$(VARIANT)/stage2/$(s)/metrics.json) ## Stage II (DAgger SFT) for VARIANT and its seen/unseen metrics
-baselines: $(foreach a,oracle forward random,$(foreach s,$(SPLITS),$(RES)/baselines/$(a)/$(s)/metrics.json)) ## The oracle, forward and random agents on both splits
-eval: stage2 baselines ## Every metrics file built so far for VARIANT (Stage II and the baselines)
-curriculum: ## The whole chain on RECIPE for both variants (bootstraps the virtualenv)
-	$(MAKE) setup
-	$(MAKE) baselines
-	$(MAKE) stage2 VARIANT=3d
-	$(MAKE) stage2 VARIANT=2d
+# ---- the report: rebuilt when any result, training log or report module is newer ----------------
+
+$(RES)/REPORT.md: $(wildcard $(RES)/*/*/*/metrics.json $(CKPT)/*/*/metrics.jsonl $(CKPT)/*/*/final/config.json) \
+		$(wildcard src/wnm3d_cli/report/*.py) | $(WNM3D)
+	$(WNM3D) report $(RUN) --out $@
+
+stage1: $(call metrics,$(VARIANT),stage1) ## Stage I (A* SFT) of VARIANT and its seen/unseen metrics
+stage2: $(call metrics,$(VARIANT),stage2) ## Stage II (DAgger-SFT) of VARIANT and its seen/unseen metrics
+stage3: $(call metrics,$(VARIANT),stage3) ## Stage III (DanceGRPO from Stage II) of VARIANT and its metrics
+stage1grpo: $(call metrics,$(VARIANT),stage1grpo) ## The ablation's DanceGRPO straight from Stage I, for VARIANT
+baselines: $(BASELINE_METRICS) ## The random, forward and oracle agents on both splits
+eval: $(foreach c,stage1 stage2 stage3,$(call metrics,$(VARIANT),$(c))) baselines ## VARIANT's three stages and the baselines, evaluated
+ablation: $(ABLATION_METRICS) ## The paper's eight configurations ({3d,2d} x 4) and the baselines on both splits (seed SEED)
+report: $(RES)/REPORT.md ## results/REPORT.md, summary.json and figures/ from whatever has been run so far
+
+curriculum: | $(WNM3D) ## Everything for RECIPE: the ablation, then the report (bootstraps .venv/)
+	@if $(MAKE) -q ablation && $(MAKE) -q report; then \
+		echo "curriculum RECIPE=$(RECIPE): every output in $(RUN)/ is up to date; nothing to do"; \
+	else \
+		$(MAKE) -j$(JOBS) --output-sync=target ablation && $(MAKE) report && \
+		echo "curriculum RECIPE=$(RECIPE): done; see $(RES)/REPORT.md"; \
+	fi
 
 clean-run: ## Delete runs/$(RECIPE)/ (asks nothing: the whole run folder goes)
 	rm -rf $(RUN)

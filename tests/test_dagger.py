@@ -3,6 +3,7 @@
 import hashlib
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -35,10 +36,12 @@ def digests(folder: Path) -> dict[str, str]:
 
 @pytest.fixture(scope="module")
 def recipe_file(tmp_path_factory):
-    """The smoke recipe with one task per shard, so two tasks make two shards."""
+    """The smoke recipe with one task per shard, so two tasks make two shards, and 10 replanning
+    steps, so a random rollout fills more than one row group."""
     text = (Path(__file__).resolve().parents[1] / "recipes" / "smoke.toml").read_text()
     path = tmp_path_factory.mktemp("recipe") / "smoke2.toml"
-    path.write_text(text.replace("tasks_per_shard = 16", "tasks_per_shard = 1"))
+    text = re.sub(r"(?m)^tasks_per_shard = \d+", "tasks_per_shard = 1", text)
+    path.write_text(re.sub(r"(?m)^max_replans = \d+", "max_replans = 10", text))
     return path
 
 
@@ -352,7 +355,7 @@ def test_a_learned_policy_checkpoint_visits_the_states(tmp_path, recipe_file, mo
     monkeypatch.setattr(policy_module.WnmPolicy, "plan", plan)
 
     short = tmp_path / "short.toml"
-    short.write_text(recipe_file.read_text().replace("max_replans = 10", "max_replans = 2"))
+    short.write_text(re.sub(r"(?m)^max_replans = \d+", "max_replans = 2", recipe_file.read_text()))
     recipe = load_recipe(short)
     stats = {"q01": [-0.9, -0.8, -0.7], "q99": [1.0, 0.8, 0.7], "scale": 4.0, "width": 32}
     ckpt = save_checkpoint(tmp_path / "stage1" / "final", model_state=build_model(recipe, seed=0).state_dict(),

@@ -31,6 +31,10 @@ def dagger_collect(
     from ..data.collect import ShardSelection, execute, finalize, plan_collection
     from ..data.dagger import KIND, DaggerProducer, image_info, policy_stats, resolve_policy
 
+    if variant is None and policy is not None:  # the checkpoint names its variant
+        from ..train.checkpoint import open_checkpoint
+
+        variant = open_checkpoint(policy).variant
     r = load_recipe(recipe, variant)
     n = r.data.tasks if tasks is None else tasks
     index, count = distributed_selection(shard_index, num_shards)

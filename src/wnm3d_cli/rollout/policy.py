@@ -94,7 +94,8 @@ def inspect_policy(path: str | Path, recipe: Recipe | None = None, variant: str 
         raise UserError(f"{what} is a WNM-{ckpt_recipe.model.variant.upper()} checkpoint, "
                         f"not WNM-{variant.upper()} (--variant)")
     if recipe is not None:
-        recipe = recipe.with_variant(variant)
+        # the checkpoint names its variant: --variant only has to agree with it, never to repeat it
+        recipe = recipe.with_variant(variant or ckpt_recipe.model.variant)
         check_compatible(ckpt_recipe, recipe, what)
     else:
         recipe = ckpt_recipe

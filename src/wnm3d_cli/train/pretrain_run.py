@@ -130,7 +130,7 @@ def pretrain(module: str, recipe: Recipe, data: Path, out: Path, on_step=None, m
             prune(out, 2)
 
     train = train_vae if module == "vae" else train_geometry
-    kwargs = (dict(kl_weight=cfg.kl_weight, ssim_weight=cfg.ssim_weight) if module == "vae"
+    kwargs = (dict(kl_weight=cfg.kl_weight, ssim_weight=cfg.ssim_weight, crop=cfg.pretrain_crop) if module == "vae"
               else dict(grad_weight=cfg.depth_grad_weight, pose_weight=cfg.pose_weight))
     out.mkdir(parents=True, exist_ok=True)
     result = train(model, _batches(make, start), stop, cfg.pretrain_lr, seed=seed, start_step=start,

@@ -1,0 +1,175 @@
+"""REPORT.md text from a run summary: the paper's Table 1 and Table 2 layouts with the paper's
+numbers beside ours, training and Stage-III tables, figures and notes.
+
+Pure text formatting of the summary, so the same summary always gives the same bytes.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+from .summary import BASELINES, CONFIGS, FULL, GRPO_STREAMS, METRICS, SPLITS, VARIANTS
+
+VARIANT_LABEL = {"3d": "WNM-3D", "2d": "WNM-2D"}
+BASELINE_LABEL = {"random": "Random agent", "forward": "Forward agent", "oracle": "Oracle (A* expert)"}
+HEADS = {"TL": "TL", "NE": "NE ↓", "OS": "OS ↑", "SR": "SR ↑", "SPL": "SPL ↑"}
+MISSING = "-"
+CHECK = "✓"
+
+
+def fmt_metric(metrics: dict[str, Any] | None, key: str) -> str:
+    """Ours: metres with 2 decimals, rates in percent with 1; '-' not run, 'n/a' nothing scoreable."""
+    if metrics is None:
+        return MISSING
+    value = metrics.get(key)
+    if value is None:
+        return "n/a"
+    return f"{value:.2f}" if key in ("TL", "NE") else f"{100 * value:.1f}"
+
+
+def fmt_paper(row: dict[str, float], key: str) -> str:
+    return f"*{row[key]:.1f}*"
+
+
+def fmt_number(value: float | None, digits: int = 4) -> str:
+    if value is None:
+        return MISSING
+    if value != 0 and (abs(value) >= 1e4 or abs(value) < 1e-3):
+        return f"{value:.3e}"
+    return f"{value:.{digits}f}"
+
+
+def _table(header: Sequence[str], rows: Sequence[Sequence[str]], align: Sequence[str]) -> list[str]:
+    marks = {"l": ":---", "c": ":---:", "r": "---:"}
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join(marks[a] for a in align) + "|"]
+    lines += ["| " + " | ".join(row) + " |" for row in rows]
+    return lines
+
+
+def _metric_cells(by_split: dict[str, Any], paper: bool = False) -> list[str]:
+    if paper:
+        return [fmt_paper(by_split[s], k) for s in SPLITS for k in METRICS]
+    return [fmt_metric(by_split[s], k) for s in SPLITS for k in METRICS]
+
+
+def _metric_header() -> list[str]:
+    return [f"{s.capitalize()} {HEADS[k]}" for s in SPLITS for k in METRICS]
+
+
+def table1(summary: dict[str, Any]) -> list[str]:
+    rows = [[BASELINE_LABEL[a], *_metric_cells(summary["baselines"][a])] for a in BASELINES]
+    for v in ("2d", "3d"):
+        rows.append([f"**{VARIANT_LABEL[v]}** (ours, full curriculum)", *_metric_cells(summary["methods"][v][FULL])])
+    for name, by_split in summary["paper"]["table1"].items():
+        rows.append([f"*{name}, paper*", *_metric_cells(by_split, paper=True)])
+    return _table(["Method", *_metric_header()], rows, ["l"] + ["r"] * 2 * len(METRICS))
+
+
+def table2(summary: dict[str, Any]) -> list[str]:
+    rows = []
+    for v in VARIANTS:
+        for c in CONFIGS:
+            marks = [CHECK if on else "" for on in c.stages]
+            rows.append([f"{VARIANT_LABEL[v]}", *marks, f"ours (`{c.name}`)",
+                         *_metric_cells(summary["methods"][v][c.name])])
+            rows.append(["", "", "", "", "*paper*", *_metric_cells(summary["paper"]["table2"][v][c.name], paper=True)])
+    return _table(["Model", "A* SFT", "DAgger-SFT", "DanceGRPO", "Source", *_metric_header()], rows,
+                  ["l", "c", "c", "c", "l"] + ["r"] * 2 * len(METRICS))
+
+
+def training_table(summary: dict[str, Any]) -> list[str]:
+    rows = []
+    for v in VARIANTS:
+        for c in CONFIGS:
+            t = summary["training"][v][c.name]
+            if not t["logged_steps"]:
+                rows.append([VARIANT_LABEL[v], f"`{c.name}`", c.kind, MISSING, MISSING, MISSING, MISSING, MISSING])
+                continue
+            steps = f"{t['logged_steps']}" + ("" if t["finished"] else " (unfinished)")
+            second = "action_loss" if c.kind == "sft" else "loss_nav"
+            rows.append([VARIANT_LABEL[v], f"`{c.name}`", c.kind, steps, fmt_number(t["first"].get("loss")),
+                         fmt_number(t["final"].get("loss")), fmt_number(t["final"].get(second)),
+                         fmt_number(t["final"].get("grad_norm"))])
+    return _table(["Model", "Configuration", "Trainer", "Steps", "First loss", "Final loss",
+                   "Final action / nav loss", "Final grad norm"], rows, ["l", "l", "l", "r", "r", "r", "r", "r"])
+
+
+def grpo_table(summary: dict[str, Any]) -> list[str]:
+    rows = []
+    for v in VARIANTS:
+        for c in CONFIGS:
+            if c.kind != "grpo":
+                continue
+            t = summary["training"][v][c.name]
+            f = t["final"]
+            if not t["logged_steps"]:
+                rows.append([VARIANT_LABEL[v], f"`{c.name}`", *[MISSING] * 8])
+                continue
+            rows.append([
+                VARIANT_LABEL[v], f"`{c.name}`", str(t["logged_steps"]),
+                " / ".join(fmt_number(f.get(f"{q}_reward_mean"), 3) for q in GRPO_STREAMS),
+                " / ".join(fmt_number(f.get(f"{q}_group_std"), 3) for q in GRPO_STREAMS),
+                " / ".join(fmt_number(f.get(f"{q}_zero_spread"), 2) for q in GRPO_STREAMS),
+                fmt_number(f.get("action_diversity"), 3),
+                " / ".join(fmt_number(f.get(k), 3) for k in ("ratio_visual_mean", "ratio_action_mean")),
+                " / ".join(fmt_number(f.get(k), 3) for k in ("clip_frac_visual", "clip_frac_action")),
+                fmt_number(f.get("grad_norm"), 3),
+            ])
+    return _table(["Model", "Configuration", "Updates", "Reward mean (vis / nav / stop)",
+                   "Group std (vis / nav / stop)", "Zero-spread (vis / nav / stop)", "Action diversity",
+                   "Ratio (vis / act)", "Clip frac (vis / act)", "Grad norm"], rows,
+                  ["l", "l", "r", "r", "r", "r", "r", "r", "r", "r"])
+
+
+def render(summary: dict[str, Any], figures: dict[str, str], notes: Sequence[str]) -> str:
+    """The whole report; ``figures`` maps a caption to a path relative to REPORT.md."""
+    recipe = summary["recipe"] or "unknown"
+    ep = summary["episodes"]
+    episodes = ", ".join(f"{ep[s]} {s}" for s in SPLITS if ep.get(s) is not None) or "no"
+    hashes = ", ".join(f"{group} `{h}`" for group, h in summary["recipe_hashes"].items()) or "no evaluation yet"
+    hashes = f"hashes: {hashes}" if summary["recipe_hashes"] else hashes
+    lines = [
+        f"# wnm3d report: recipe `{recipe}`",
+        "",
+        f"Recipe `{recipe}` ({hashes}), evaluation seed {summary['seed'] or '-'}, "
+        f"{episodes} episodes of the frozen `homes` splits, closed loop with receding-horizon replanning. "
+        "TL and NE are in metres, OS, SR and SPL in percent; `-` marks a piece not run yet. "
+        "*Italic* rows are the paper's GN-Bench numbers (Tables 1 and 2 of the paper), for reference only: "
+        "another benchmark at another model scale.",
+        "",
+        "## Table 1: closed-loop navigation",
+        "",
+        *table1(summary),
+        "",
+        "## Table 2: training-stage ablation",
+        "",
+        *table2(summary),
+        "",
+        "## Training",
+        "",
+        "Losses from each checkpoint folder's `metrics.jsonl`; final values are means over the last 10% of the steps.",
+        "",
+        *training_table(summary),
+        "",
+        "## Stage III diagnostics",
+        "",
+        "Means over the last 10% of the DanceGRPO updates. A group with zero reward spread gives no advantage; "
+        "the policy ratios should stay near 1 and the clip fractions small.",
+        "",
+        *grpo_table(summary),
+        "",
+        "## Figures",
+        "",
+    ]
+    for caption, path in figures.items():
+        lines += [f"### {caption}", "", f"![{caption}]({path})", ""]
+    if not figures:
+        lines += ["No figures were drawn.", ""]
+    lines += ["## Notes", ""]
+    lines += [f"- {n}" for n in notes]
+    if summary["missing"]:
+        lines.append(f"- Not run yet ({len(summary['missing'])}): " + "; ".join(summary["missing"]) + ".")
+    else:
+        lines.append("- Every configuration of the ablation and every baseline is present.")
+    lines += [f"- {i}." for i in summary["issues"]]
+    return "\n".join(lines).rstrip("\n") + "\n"
