@@ -6,6 +6,15 @@ fp32 matmul rate measured in the same run. Model FLOPs are counted by
 workload; peak is a large square fp32 matmul timed before and after each workload (the higher
 value is used, so the ratio is conservative).
 
+What FlopCounterMode is told beyond its own table: the CPU kernels that PyTorch dispatches to on
+this machine but that torch's formula table (written for CUDA) leaves out, so they would count
+zero. ``_scaled_dot_product_flash_attention_for_cpu`` and its backward (every
+``F.scaled_dot_product_attention`` on CPU: counted with torch's own SDPA formulas, dense, as on
+CUDA) and ``mkldnn_convolution`` (the oneDNN call ``CausalConv3d`` makes for a batch of one, which
+the frozen encoders run per sample: torch's convolution formula). Rows print the attention share
+and the ratio without it (``ratio_no_attention``: matmuls and convolutions only), so figures from
+before attention was counted stay comparable.
+
 Workloads (the ``cpu`` recipe unless --recipe):
 
 - ``train_step``: one optimiser step of Stage I: frozen VAE / geometry encoder (no gradient) on the
@@ -32,7 +41,7 @@ import json
 import time
 
 import torch
-from torch.utils.flop_counter import FlopCounterMode
+from torch.utils.flop_counter import FlopCounterMode, conv_flop_count, sdpa_backward_flop_count, sdpa_flop_count
 
 from wnm3d_cli.flow.loss import make_flow_batch, world_action_loss
 from wnm3d_cli.flow.samplers import ode_sample
@@ -63,10 +72,35 @@ def matmul_peak(n: int = 3072, repeats: int = 3) -> tuple[float, float]:
     return flops / wall, flops / cpu
 
 
-def count_flops(fn) -> int:
-    with FlopCounterMode(display=False) as counter:
+def _cpu_sdpa_flop(query, key, value, *args, out_shape=None, **kwargs) -> int:
+    return sdpa_flop_count(query, key, value)
+
+
+def _cpu_sdpa_backward_flop(grad_out, query, key, value, *args, out_shape=None, **kwargs) -> int:
+    return sdpa_backward_flop_count(grad_out, query, key, value)
+
+
+def _mkldnn_conv_flop(x, weight, *args, out_shape=None, **kwargs) -> int:
+    return conv_flop_count(x, weight, out_shape, transposed=False)
+
+
+_aten = torch.ops.aten
+ATTENTION_OPS = (_aten._scaled_dot_product_flash_attention_for_cpu,
+                 _aten._scaled_dot_product_flash_attention_for_cpu_backward)
+CPU_FLOPS = {  # see the module docstring
+    _aten._scaled_dot_product_flash_attention_for_cpu: _cpu_sdpa_flop,
+    _aten._scaled_dot_product_flash_attention_for_cpu_backward: _cpu_sdpa_backward_flop,
+    _aten.mkldnn_convolution: _mkldnn_conv_flop,
+}
+
+
+def count_flops(fn) -> tuple[int, int]:
+    """(all FLOPs, of which attention) of one call of ``fn``."""
+    with FlopCounterMode(display=False, custom_mapping=CPU_FLOPS) as counter:
         fn()
-    return counter.get_total_flops()
+    per_op = counter.get_flop_counts()["Global"]
+    attention = sum(per_op.get(op, 0) for op in ATTENTION_OPS)
+    return counter.get_total_flops(), attention
 
 
 def synthetic_batch(recipe, model, batch: int, generator: torch.Generator) -> dict:
@@ -151,7 +185,7 @@ def make_sample(recipe, model, data: dict, generator: torch.Generator, encode: b
 def measure(name: str, fn, threads: int, repeats: int, extra: dict) -> dict:
     torch.set_num_threads(threads)
     fn()  # warm-up (allocator, kernels, caches)
-    flops = count_flops(fn)
+    flops, attention = count_flops(fn)
     peak_before = matmul_peak()
     wall, cpu = timed(fn, repeats)
     peak_after = matmul_peak()
@@ -161,11 +195,13 @@ def measure(name: str, fn, threads: int, repeats: int, extra: dict) -> dict:
     ratio = achieved / peak_wall
     return {
         "workload": name, "threads": threads, **extra, "gflop": round(flops / 1e9, 3),
+        "gflop_attention": round(attention / 1e9, 3),
         "wall_s": round(wall, 4), "cpu_s": round(cpu, 4),
         "achieved_gflops": round(achieved / 1e9, 2), "peak_gflops": round(peak_wall / 1e9, 2),
-        "ratio": round(ratio, 3),
+        "ratio": round(ratio, 3), "ratio_no_attention": round((flops - attention) / wall / peak_wall, 3),
         "achieved_gflops_per_cpu_s": round(achieved_cpu / 1e9, 2), "peak_gflops_per_cpu_s": round(peak_cpu / 1e9, 2),
         "ratio_cpu_time": round(achieved_cpu / peak_cpu, 3),
+        "ratio_cpu_time_no_attention": round((flops - attention) / cpu / peak_cpu, 3),
         "target_ratio": TARGET_RATIO, "meets_target": ratio >= TARGET_RATIO,
     }
 

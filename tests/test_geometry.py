@@ -19,6 +19,8 @@ from wnm3d_cli.models.geometry import (
     prepare_geometry_depth,
     prepare_geometry_input,
     relative_poses,
+    rope_pair_order,
+    rope_phases,
     rope_tables,
 )
 from wnm3d_cli.recipe import GeometryConfig, load_recipe
@@ -131,6 +133,57 @@ def test_rope_scores_depend_only_on_relative_position():
 
     assert score((3, 5), (1, 2)) == pytest.approx(score((7, 9), (5, 6)), abs=1e-4)
     assert score((3, 5), (1, 2)) != pytest.approx(score((3, 5), (2, 2)), abs=1e-4)
+
+
+def test_rope_as_complex_product_in_pair_order_equals_rotate_half():
+    """The encoder's one-pass RoPE (pair order, complex phases) is the reference rotation, reordered."""
+    torch.manual_seed(0)
+    d = 16
+    pos = torch.randint(0, 9, (7, 2))
+    x = torch.randn(3, 2, 7, d)
+    order = rope_pair_order(d)
+    assert sorted(order.tolist()) == list(range(d))
+    ref = apply_rope_2d(x, rope_tables(pos, d))[..., order]
+    fast = torch.view_as_real(torch.view_as_complex(x[..., order].reshape(3, 2, 7, d // 2, 2).contiguous())
+                              * rope_phases(pos, d)).flatten(-2)
+    torch.testing.assert_close(fast, ref, rtol=1e-5, atol=1e-5)
+
+
+def _reference_block(block, x, pos):
+    """VGGT's block written out plainly: qkv -> qk-LayerNorm -> RoPE (rotate-half) -> SDPA -> proj, layer scale."""
+    attn = block.attn
+    n, length, dim = x.shape
+    h = attn.heads
+    q, k, v = attn.qkv(block.norm1(x)).view(n, length, 3, h, dim // h).permute(2, 0, 3, 1, 4)
+    q, k = attn.q_norm(q), attn.k_norm(k)
+    if pos is not None:
+        tables = rope_tables(pos, dim // h)
+        q, k = apply_rope_2d(q, tables), apply_rope_2d(k, tables)
+    y = torch.nn.functional.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(n, length, dim)
+    x = x + block.ls1(attn.proj(y))
+    return x + block.ls2(block.mlp(block.norm2(x)))
+
+
+def test_blocks_compute_the_reference_function():
+    """Folded layer scale, fused qk-norm and pair-order RoPE change nothing but float rounding,
+    so a VGGT state dict mapped in by name gives VGGT's outputs."""
+    enc = tiny_encoder(seed=3)
+    g = torch.Generator().manual_seed(1)
+    with torch.no_grad():  # non-trivial norms and layer scales
+        for name, p in enc.named_parameters():
+            if "norm" in name or name.endswith("gamma"):
+                p.copy_(torch.randn(p.shape, generator=g))
+    x = torch.randn(2, 9, 32, generator=g)
+    pos = torch.randint(0, 4, (9, 2), generator=g)
+    block = enc.aggregator.frame_blocks[1]
+    with torch.no_grad():
+        torch.testing.assert_close(block(x, rope_phases(pos, 16)), _reference_block(block, x, pos), rtol=1e-4, atol=1e-5)
+        camera, tokens = enc.camera_head.trunk[0], torch.randn(2, 5, 64, generator=g)  # no RoPE, width 2C
+        torch.testing.assert_close(camera(tokens), _reference_block(camera, tokens, None), rtol=1e-4, atol=1e-5)
+    # and it trains: gradients reach the layer scale and the qk-norms through the fused path
+    out = block(x, rope_phases(pos, 16)).square().sum()
+    out.backward()
+    assert block.ls1.gamma.grad.abs().sum() > 0 and block.attn.k_norm.weight.grad.abs().sum() > 0
 
 
 def test_optimisation_reduces_loss():

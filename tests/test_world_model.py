@@ -13,6 +13,7 @@ import torch
 from wnm3d_cli.cli.model_info import describe_model
 from wnm3d_cli.errors import UserError
 from wnm3d_cli.models.context import BOS, EOS, PAD, Context, ImageEncoder, TextEncoder, Tokenizer
+from wnm3d_cli.models.geometry import prepare_geometry_input
 from wnm3d_cli.models.world_model import build_model
 from wnm3d_cli.recipe import load_recipe
 
@@ -95,6 +96,34 @@ def test_end_to_end_velocity_cached_and_unconditional(variant):
         ref, _ = model.velocity(prefix, context.without_instruction(), video, actions, sigma)
     assert torch.allclose(uv, ref, atol=1e-5)  # ...and the null condition is "instruction hidden"
     assert model.guided_velocity_fns(prefix, context, 1.0)[1] is None
+
+
+@pytest.mark.parametrize("variant", ["3d", "2d"])
+def test_frozen_encoders_run_per_sample_with_the_batched_results(variant):
+    """encode_video / prefix_features split the batch into samples (cache-sized work on CPU): the
+    results are those of one batched call, and a row does not depend on its neighbours, bit for bit."""
+    recipe = load_recipe("smoke", variant)
+    model = build_model(recipe, "cpu", seed=0)
+    g = torch.Generator().manual_seed(0)
+    h, w, m = recipe.sim.height, recipe.sim.width, recipe.model
+    video = torch.rand(3, 3, model.video_frames, h, w, generator=g) * 2 - 1
+    history = torch.rand(3, 3, m.history, h, w, generator=g) * 2 - 1
+    close = dict(rtol=1e-4, atol=1e-5)
+    with torch.no_grad():
+        latents = model.encode_video(video)
+        torch.testing.assert_close(latents, model.vae.encode(video), **close)
+        assert torch.equal(model.encode_video(video[1:2]), latents[1:2])
+        features = model.prefix_features(history)
+        if variant == "3d":
+            frames = prepare_geometry_input(history.transpose(1, 2), m.geometry.image_size)
+            batched = model.geometry_encoder(frames, heads=False).levels
+            assert len(features) == len(batched)
+            for got, want, alone in zip(features, batched, model.prefix_features(history[2:])):
+                torch.testing.assert_close(got, want, **close)
+                assert torch.equal(alone, got[2:])
+        else:
+            torch.testing.assert_close(features, model.vae.encode(history), **close)
+            assert torch.equal(model.prefix_features(history[2:]), features[2:])
 
 
 def test_gradients_reach_every_trainable_module():

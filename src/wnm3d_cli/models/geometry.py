@@ -28,6 +28,7 @@ VGGT-Omega state dict maps in by a name table.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -66,8 +67,9 @@ def rope_tables(pos: torch.Tensor, head_dim: int) -> tuple[torch.Tensor, torch.T
     """cos/sin tables [L, head_dim] for 2-D positions [L, 2] (row, col).
 
     The first half of each head's channels rotates with the row, the second half with the column;
-    within a half, channel pairs (i, i + d/2) rotate at frequency ROPE_FREQ^(-2i/d). Computed once per
-    forward and shared by every block (the positions do not change between blocks).
+    within a half, channel pairs (i, i + d/2) rotate at frequency ROPE_FREQ^(-2i/d). This is the
+    reference (rotate-half) form, as VGGT writes it; the encoder runs the same rotation as
+    :func:`rope_phases`, computed once per forward and shared by every block.
     """
     d = head_dim // 2
     inv = 1.0 / (ROPE_FREQ ** (torch.arange(0, d, 2, device=pos.device, dtype=torch.float32) / d))
@@ -88,6 +90,40 @@ def apply_rope_2d(x: torch.Tensor, tables: tuple[torch.Tensor, torch.Tensor]) ->
     return x * cos + _rotate_halves(x) * sin
 
 
+def rope_pair_order(head_dim: int) -> torch.Tensor:
+    """Channel permutation that puts each RoPE-2D rotation pair (i, i + d/4 within a half) side by side.
+
+    In this order the rotation of :func:`apply_rope_2d` is one complex product per pair
+    (:func:`rope_phases`), one pass over the queries instead of five (negate, stack, two products,
+    sum). A common permutation of query and key channels leaves every score q.k unchanged, so the
+    encoder permutes the q/k rows of its ``qkv`` weight on the fly; the stored weights keep VGGT's layout.
+    """
+    half, quarter = head_dim // 2, head_dim // 4
+    j = torch.arange(quarter)
+    pairs = torch.stack([j, j + quarter], dim=-1).flatten()  # 0, q, 1, q+1, ...
+    return torch.cat([pairs, pairs + half])
+
+
+def rope_phases(pos: torch.Tensor, head_dim: int) -> torch.Tensor:
+    """Complex rotations [L, head_dim/2] for 2-D positions [L, 2], in :func:`rope_pair_order`."""
+    d = head_dim // 2
+    inv = 1.0 / (ROPE_FREQ ** (torch.arange(0, d, 2, device=pos.device, dtype=torch.float32) / d))
+    ang = (pos.to(torch.float32)[..., None] * inv).flatten(-2)  # [L, 2 * d/2]: row pairs, then column pairs
+    return torch.polar(torch.ones_like(ang), ang)
+
+
+@functools.lru_cache(maxsize=64)
+def _qk_order(heads: int, head_dim: int, rope: bool, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """(per-head channel order, q/k rows of the qkv weight in that order) for :meth:`Attention.attend`.
+
+    Cached rather than kept as buffers, so nothing needs restoring in a module materialised from
+    the meta device.
+    """
+    order = rope_pair_order(head_dim) if rope else torch.arange(head_dim)
+    rows = (torch.arange(heads)[:, None] * head_dim + order).flatten()
+    return order.to(device), torch.cat([rows, rows + heads * head_dim]).to(device)
+
+
 class Attention(nn.Module):
     def __init__(self, dim: int, heads: int, rope: bool = True) -> None:
         super().__init__()
@@ -100,14 +136,32 @@ class Attention(nn.Module):
         self.proj = nn.Linear(dim, dim)
         self.rope = rope
 
-    def forward(self, x: torch.Tensor, rope: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+    def attend(self, x: torch.Tensor, phases: torch.Tensor | None = None) -> torch.Tensor:
+        """Attention output before `proj`, [N, L, dim]; `phases` from :func:`rope_phases`.
+
+        Computes qkv -> per-head qk-LayerNorm -> RoPE-2D -> SDPA like the reference, with q and k
+        in :func:`rope_pair_order` (an exact reordering): they come out of one contiguous matmul,
+        are normalised in one LayerNorm call and rotated by one complex product.
+        """
         n, length, dim = x.shape
-        q, k, v = self.qkv(x).view(n, length, 3, self.heads, dim // self.heads).permute(2, 0, 3, 1, 4)
-        q, k = self.q_norm(q), self.k_norm(k)
-        if self.rope and rope is not None:
-            q, k = apply_rope_2d(q, rope), apply_rope_2d(k, rope)
-        y = F.scaled_dot_product_attention(q, k, v)
-        return self.proj(y.transpose(1, 2).reshape(n, length, dim))
+        h, d = self.heads, dim // self.heads
+        order, rows = _qk_order(h, d, self.rope, x.device)
+        qk = F.linear(x, self.qkv.weight[rows], self.qkv.bias[rows]).view(n, length, 2, h, d)
+        v = F.linear(x, self.qkv.weight[2 * dim :], self.qkv.bias[2 * dim :]).view(n, length, h, d)
+        if self.q_norm.eps != self.k_norm.eps:
+            raise ValueError("q_norm and k_norm must share eps")
+        weight = torch.stack([self.q_norm.weight[order], self.k_norm.weight[order]])[:, None]
+        bias = torch.stack([self.q_norm.bias[order], self.k_norm.bias[order]])[:, None]
+        qk = torch.addcmul(bias, F.layer_norm(qk, (d,), eps=self.q_norm.eps), weight)  # [N, L, 2, h, d]
+        if self.rope and phases is not None:
+            rotated = torch.view_as_complex(qk.view(n, length, 2, h, d // 2, 2)) * phases.view(length, 1, 1, d // 2)
+            qk = torch.view_as_real(rotated).view(n, length, 2, h, d)
+        q, k = qk.unbind(2)
+        y = F.scaled_dot_product_attention(q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2))
+        return y.transpose(1, 2).reshape(n, length, dim)
+
+    def forward(self, x: torch.Tensor, phases: torch.Tensor | None = None) -> torch.Tensor:
+        return self.proj(self.attend(x, phases))
 
 
 class Mlp(nn.Module):
@@ -141,9 +195,14 @@ class Block(nn.Module):
         self.mlp = Mlp(dim, int(dim * MLP_RATIO))
         self.ls2 = LayerScale(dim)
 
-    def forward(self, x: torch.Tensor, rope: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
-        x = x + self.ls1(self.attn(self.norm1(x), rope))
-        return x + self.ls2(self.mlp(self.norm2(x)))
+    def forward(self, x: torch.Tensor, phases: torch.Tensor | None = None) -> torch.Tensor:
+        # x + ls(W y + b) as one matmul with the layer scale folded into W and b (gamma * W is a
+        # [dim, hidden] product, the activations are not touched twice); the same function.
+        g1, g2 = self.ls1.gamma, self.ls2.gamma
+        proj, fc2 = self.attn.proj, self.mlp.fc2
+        x = F.linear(self.attn.attend(self.norm1(x), phases), proj.weight * g1[:, None], proj.bias * g1).add_(x)
+        hidden = F.gelu(self.mlp.fc1(self.norm2(x)))
+        return F.linear(hidden, fc2.weight * g2[:, None], fc2.bias * g2).add_(x)
 
 
 class PatchEmbed(nn.Module):
@@ -199,13 +258,13 @@ class Aggregator(nn.Module):
         ], dim=1)
         n, p, c = tokens.shape
         head_dim = c // self.frame_blocks[0].attn.heads if len(self.frame_blocks) else c
-        rope_frame = rope_tables(self.positions(hs, ws, frames.device), head_dim)
-        rope_global = tuple(t.repeat(k, 1) for t in rope_frame)  # the same per-view positions, K times
+        phases_frame = rope_phases(self.positions(hs, ws, frames.device), head_dim)
+        phases_global = phases_frame.repeat(k, 1)  # the same per-view positions, K times
         out: dict[int, torch.Tensor] = {}
         for i, (frame_block, global_block) in enumerate(zip(self.frame_blocks, self.global_blocks)):
-            tokens = frame_block(tokens.reshape(n, p, c), rope_frame)
+            tokens = frame_block(tokens.reshape(n, p, c), phases_frame)
             frame_out = tokens.view(b, k, p, c)
-            tokens = global_block(tokens.reshape(b, k * p, c), rope_global)
+            tokens = global_block(tokens.reshape(b, k * p, c), phases_global)
             if i in keep:
                 out[i] = torch.cat([frame_out, tokens.view(b, k, p, c)], dim=-1)
         return out
