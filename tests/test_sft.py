@@ -74,9 +74,17 @@ def test_ddp_two_processes_match_one(setup, tmp_path):
     root, recipe = setup
     single = SftTrainer(recipe, settings(root, tmp_path / "single")).run()
     torch.multiprocessing.spawn(_ddp_worker, args=(2, str(tmp_path / "pg"), root, tmp_path / "ddp", recipe), nprocs=2)
+    from wnm3d_cli.models.world_model import build_model
+
     a, b = open_checkpoint(single).state_dict(), open_checkpoint(tmp_path / "ddp").state_dict()
-    for k in a:
-        torch.testing.assert_close(b[k], a[k], rtol=1e-4, atol=1e-5)
+    init = build_model(recipe, seed=recipe.sft.seed).state_dict()
+    # Per-process batches round differently (~1e-7), and Adam turns noise-level gradients of some
+    # weights into full steps, so compare whole updates: the runs must differ by far less than
+    # they moved (unsynchronised gradients would leave them about as far apart as they moved).
+    trained = [k for k in a if not k.startswith(("vae.", "geometry_encoder."))]
+    moved = torch.cat([(a[k] - init[k]).flatten() for k in trained]).norm()
+    apart = torch.cat([(a[k] - b[k]).flatten() for k in a]).norm()
+    assert moved > 0 and apart < 0.01 * moved, (float(apart), float(moved))
     assert losses(tmp_path / "ddp") == pytest.approx(losses(tmp_path / "single"), rel=1e-4)
 
 

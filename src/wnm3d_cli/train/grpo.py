@@ -325,6 +325,9 @@ class GrpoTrainer:
         record = {"update": update + 1, "taus": taus, "lr": g.lr, **{k: float(np.mean(v)) for k, v in logs.items()}}
         record.update(self._diagnostics(scores))
         record = {k: (dist.mean(v) if isinstance(v, float) else v) for k, v in record.items()}
+        for q in STREAMS:
+            total, count = record.pop(f"{q}_reward_sum"), record.pop(f"{q}_reward_count")
+            record[f"{q}_reward_mean"] = total / count if count else 0.0
         samples = len(taus) * g.branches * g.condition_batch
         record["samples_per_s"] = samples / max(time.perf_counter() - tic, 1e-9)
         return record
@@ -336,7 +339,9 @@ class GrpoTrainer:
             valid = [s.get(f"{q}_valid") for s in scores]
             reward = np.concatenate([s[q].reshape(s[q].shape[0], s[q].shape[1], -1) for s in scores])
             mask = None if valid[0] is None else np.concatenate([v.reshape(v.shape[0], v.shape[1], -1) for v in valid])
-            out[f"{q}_reward_mean"] = float(reward.mean() if mask is None else reward[mask].mean() if mask.any() else 0.0)
+            kept = reward if mask is None else reward[mask]
+            # sums and counts, not means: ranks hold different numbers of valid chunks
+            out[f"{q}_reward_sum"], out[f"{q}_reward_count"] = float(kept.sum()), float(kept.size)
             out[f"{q}_group_std"], out[f"{q}_zero_spread"] = group_spread(reward, mask)
         actions = np.concatenate([s["actions"] for s in scores])  # [N * strata, H, 32, 3]
         out["action_diversity"] = float(actions.std(axis=1).mean())
