@@ -315,7 +315,7 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(dataset, tmp_path, reci
         (["--agent", "random", "--policy", cpu, "--tasks", 2, "--out", z], "exactly one of"),
         (["--agent", "walker", "--tasks", 2, "--out", z], "unknown agent"),
         (["--policy", cpu, "--tasks", 2, "--out", z], "another recipe"),
-        (["--policy", two_d, "--tasks", 2, "--out", z], "WNM-2D"),
+        (["--policy", two_d, "--variant", "3d", "--tasks", 2, "--out", z], "WNM-2D"),
         (["--policy", vae, "--tasks", 2, "--out", z], "pretrained vae"),
         (["--policy", tmp_path / "nothing", "--tasks", 2, "--out", z], "no checkpoint"),
         (["--agent", "oracle", "--tasks", TASKS, "--out", dataset], "policy"),  # a stale --out of another run
