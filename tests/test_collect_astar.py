@@ -1,6 +1,5 @@
 """`collect-astar` end to end on the smoke recipe: layout, determinism, kill-and-resume, plain readers."""
 
-import hashlib
 import json
 import os
 import signal
@@ -12,22 +11,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-WNM3D = [sys.executable, "-m", "wnm3d_cli.cli"]
+from cli_helpers import WNM3D, digests as shard_digests, run
+
 TASKS = 40
 
 
-def run(*args, check=True, **kw):
-    proc = subprocess.run([*WNM3D, *map(str, args)], capture_output=True, text=True, **kw)
-    if check and proc.returncode != 0:
-        raise AssertionError(f"{args} failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
-    return proc
-
-
 def digests(folder: Path) -> dict[str, str]:
-    return {
-        str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
-        for p in sorted(folder.rglob("*.parquet"))
-    }
+    return shard_digests(folder, "*.parquet")
 
 
 @pytest.fixture(scope="module")

@@ -1,6 +1,5 @@
 """`dagger-collect` on the smoke recipe: record contents, determinism, kill-and-resume, loader, bad input."""
 
-import hashlib
 import json
 import os
 import re
@@ -16,22 +15,8 @@ import pytest
 
 from wnm3d_cli.recipe import load_recipe
 
-WNM3D = [sys.executable, "-m", "wnm3d_cli.cli"]
+from cli_helpers import WNM3D, digests, run
 TASKS = 2  # two shards of one task
-
-
-def run(*args, check=True, **kw):
-    proc = subprocess.run([*WNM3D, *map(str, args)], capture_output=True, text=True, **kw)
-    if check and proc.returncode != 0:
-        raise AssertionError(f"{args} failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
-    return proc
-
-
-def digests(folder: Path) -> dict[str, str]:
-    return {
-        str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
-        for p in sorted(folder.rglob("*")) if p.is_file()
-    }
 
 
 @pytest.fixture(scope="module")

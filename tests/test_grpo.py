@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import subprocess
 import sys
 from pathlib import Path
 
@@ -17,13 +16,13 @@ import numpy as np
 import pytest
 import torch
 
+from cli_helpers import run
 from wnm3d_cli.flow.samplers import counterfactual_sample, draw_sde_noises, sde_sample
 from wnm3d_cli.recipe import GrpoConfig, load_recipe
 from wnm3d_cli.train.grpo_objective import (
     StratumRatios, clipped_surrogate, group_advantages, group_spread, stage3_loss,
 )
 
-WNM3D = [sys.executable, "-m", "wnm3d_cli.cli"]
 STATS = {"q01": [-0.3, -0.4, -0.8], "q99": [1.2, 0.4, 0.8], "scale": 4.0, "width": 32}
 
 
@@ -123,13 +122,6 @@ def test_counterfactual_branches_share_noise_until_the_intervention():
 
 
 # ---- `wnm3d grpo` end to end ---------------------------------------------------------------
-
-
-def run(*args, check=True):
-    proc = subprocess.run([*WNM3D, *map(str, args)], capture_output=True, text=True)
-    if check and proc.returncode != 0:
-        raise AssertionError(f"{args} failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
-    return proc
 
 
 def _fast(recipe):

@@ -144,6 +144,22 @@ def open_run(out: Path, expected: dict[str, Any]) -> tuple[bool, Checkpoint | No
     return False, latest
 
 
+def resume_run(out: Path, expected: dict[str, Any], model: torch.nn.Module, stateful: dict[str, Any]) -> int:
+    """Load the newest complete checkpoint of this run into ``model`` and ``stateful`` (optimiser,
+    scheduler: saved under the same names in ``optimizer.pt``); returns the step to continue from,
+    0 for a fresh run, -1 for a finished one (see :func:`open_run`)."""
+    finished, latest = open_run(out, expected)
+    if finished:
+        return -1
+    if latest is None:
+        return 0
+    model.load_state_dict(latest.state_dict())
+    saved = latest.training_state()["optimizer"]
+    for name, obj in stateful.items():
+        obj.load_state_dict(saved[name])
+    return latest.step
+
+
 def _check_same_run(config: dict[str, Any], expected: dict[str, Any], out: Path) -> None:
     for key, value in expected.items():
         if config.get(key) != value:

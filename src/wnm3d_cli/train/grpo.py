@@ -50,7 +50,7 @@ from ..recipe import Recipe
 from ..rewards import RewardRecord, load_flow_ridge, score_sample
 from ..rollout.policy import MIN_ROWS, decode_actions, paired_velocity_fns
 from ..sim.scene import Scene, load_scene
-from .checkpoint import FINAL, check_compatible, open_checkpoint, open_run, prune, save_checkpoint, step_path
+from .checkpoint import FINAL, check_compatible, open_checkpoint, prune, resume_run, save_checkpoint, step_path
 from .distributed import Distributed
 from .grpo_objective import StratumRatios, group_advantages, group_spread, ratio_stats, stage3_loss
 from .objective import frame_to_image, frames_to_video
@@ -172,17 +172,6 @@ class GrpoTrainer:
         self.params = self.model.trainable_parameters()
         self.optimizer = torch.optim.AdamW(self.params, lr=g.lr, betas=g.betas, eps=g.eps,
                                            weight_decay=g.weight_decay)
-
-    def _resume(self) -> int:
-        """Resume from the newest complete checkpoint of this same run (-1: already finished)."""
-        finished, latest = open_run(self.s.out, {"recipe_hash": self.recipe.hash, **self.run_config})
-        if finished:
-            return -1
-        if latest is None:
-            return 0
-        self.model.load_state_dict(latest.state_dict())
-        self.optimizer.load_state_dict(latest.training_state()["optimizer"]["optimizer"])
-        return latest.step
 
     def _save(self, path: Path, update: int) -> None:
         save_checkpoint(path, model_state=self.model.state_dict(), recipe=self.recipe,
@@ -351,7 +340,8 @@ class GrpoTrainer:
 
     def run(self, on_update: Callable[[dict], None] = lambda rec: None) -> Path:
         self.build()
-        start = self._resume()
+        start = resume_run(self.s.out, {"recipe_hash": self.recipe.hash, **self.run_config}, self.model,
+                           {"optimizer": self.optimizer})
         out = self.s.out
         if start < 0:
             return out / FINAL

@@ -24,7 +24,7 @@ from ..data.loader import SampleSpec, TrajectorySamples
 from ..data.normalize import ActionNormalizer
 from ..data.reader import DatasetReader
 from ..models.world_model import WorldActionModel, build_model
-from .checkpoint import FINAL, check_compatible, open_checkpoint, open_run, prune, save_checkpoint, step_path
+from .checkpoint import FINAL, check_compatible, open_checkpoint, prune, resume_run, save_checkpoint, step_path
 from .distributed import Distributed
 from .objective import world_action_objective
 
@@ -152,18 +152,8 @@ class SftTrainer:
 
     # ---- the loop ---------------------------------------------------------------------------
 
-    def _check_run_folder(self) -> int:
-        """Resume from the newest complete checkpoint of this same run (-1: already finished)."""
-        finished, latest = open_run(self.s.out, {"recipe_hash": self.recipe.hash, **self.run_config})
-        if finished:
-            return -1
-        if latest is None:
-            return 0
-        self.model.load_state_dict(latest.state_dict())
-        state = latest.training_state()
-        self.optimizer.load_state_dict(state["optimizer"]["optimizer"])
-        self.scheduler.load_state_dict(state["optimizer"]["scheduler"])
-        return latest.step
+    def _stateful(self) -> dict:
+        return {"optimizer": self.optimizer, "scheduler": self.scheduler}
 
     def _save(self, path: Path, step: int) -> None:
         save_checkpoint(
@@ -173,7 +163,7 @@ class SftTrainer:
             action_stats=self.normalizer.to_dict(),
             step=step,
             config=self.run_config,
-            optimizer_state={"optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict()},
+            optimizer_state={k: v.state_dict() for k, v in self._stateful().items()},
             training_state={"step": step, "epoch": step // self.steps_per_epoch},
         )
 
@@ -188,7 +178,8 @@ class SftTrainer:
 
     def run(self, on_step: Callable[[dict], None] = lambda rec: None) -> Path:
         self.build()
-        start = self._check_run_folder()
+        start = resume_run(self.s.out, {"recipe_hash": self.recipe.hash, **self.run_config}, self.model,
+                           self._stateful())
         out = self.s.out
         if start < 0:
             return out / FINAL
