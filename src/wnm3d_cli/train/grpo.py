@@ -248,18 +248,18 @@ class GrpoTrainer:
                                eta_action=g.eta_action, action_dims=self.recipe.model.action_dims,
                                cfg_scale=flow.cfg_scale, uncond_fn=ufn, reduction=g.log_prob_reduction)
 
-    def _sample(self, update: int, ids: list[int], x: "GrpoTrainer.Inputs", prefix, context, taus: list[int]):
+    def _sample(self, update: int, ids: list[int], prefix, context, block0, taus: list[int]):
+        """The counterfactual groups of this update (call under no_grad)."""
         flow, g, model = self.recipe.flow, self.recipe.grpo, self.model
         h = g.branches
-        with torch.no_grad():
-            (video_init, action_init), shared, branch = self._noise(update, ids)
-            fn, ufn = paired_velocity_fns(model, prefix, context, flow.cfg_scale)
-            bfn, bufn = paired_velocity_fns(model, prefix.repeat(h, 1, 1), context.repeat(h), flow.cfg_scale)
-            return counterfactual_sample(
-                fn, bfn, video_init, action_init, inference_sigmas(flow.sample_steps, flow.shift), shared, taus,
-                branch, branches=h, blocks=model.blocks, eta_video=g.eta_visual, eta_action=g.eta_action,
-                action_dims=self.recipe.model.action_dims, cfg_scale=flow.cfg_scale, uncond_fn=ufn,
-                branch_uncond_fn=bufn, video_block0=x.block0, reduction=g.log_prob_reduction)
+        (video_init, action_init), shared, branch = self._noise(update, ids)
+        fn, ufn = paired_velocity_fns(model, prefix, context, flow.cfg_scale)
+        bfn, bufn = paired_velocity_fns(model, prefix.repeat(h, 1, 1), context.repeat(h), flow.cfg_scale)
+        return counterfactual_sample(
+            fn, bfn, video_init, action_init, inference_sigmas(flow.sample_steps, flow.shift), shared, taus,
+            branch, branches=h, blocks=model.blocks, eta_video=g.eta_visual, eta_action=g.eta_action,
+            action_dims=self.recipe.model.action_dims, cfg_scale=flow.cfg_scale, uncond_fn=ufn,
+            branch_uncond_fn=bufn, video_block0=block0, reduction=g.log_prob_reduction)
 
     def _score(self, conds: list[Condition], trajectory) -> dict[str, np.ndarray]:
         """Reward arrays of one stratum: visual [N, H], nav/stop [N, H, B], nav_valid [N, H, B], actions."""
@@ -287,7 +287,7 @@ class GrpoTrainer:
         x = self._inputs(conds)
         with torch.no_grad():
             prefix, context = self._condition(x)
-            trajectories = self._sample(update, ids, x, prefix, context, taus)
+            trajectories = self._sample(update, ids, prefix, context, x.block0, taus)
             old = [self._replay(prefix, context, t.transitions[0]) for t in trajectories]
         scores = [self._score(conds, t) for t in trajectories]
         # rows h * N + n, as the sampler lays them out
