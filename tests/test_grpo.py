@@ -89,7 +89,7 @@ def _velocity(video, action, sigma_blocks):
     return torch.tanh(video) * (1 + s) - 0.2, action * 0.5 - s.reshape(-1, 1, 1) * 0.1
 
 
-def test_counterfactual_branches_share_noise_until_the_intervention():
+def test_counterfactual_sample_equals_independent_branch_runs():
     n, h, blocks, steps = 3, 4, 2, 6
     video_shape, action_shape = (n, 2, 5, 2, 3), (n, 8, 4)
     g = torch.Generator().manual_seed(1)
