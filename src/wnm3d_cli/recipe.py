@@ -66,6 +66,7 @@ class DataConfig:
     """Demonstration collection and shard format."""
 
     tasks: int = 16000
+    dagger_tasks: int = 16000  # training tasks each `dagger-collect` rolls out (the paper: the same 16K)
     tasks_per_shard: int = 64
     image_format: Literal["png", "jpeg"] = "jpeg"
     jpeg_quality: int = 95
@@ -506,6 +507,7 @@ def validate(recipe: Recipe) -> None:
         (0 < recipe.flow.cond_dropout < 1 or recipe.flow.cond_dropout == 0, "flow.cond_dropout must be in [0, 1)"),
         (recipe.expert.action_spacing_m > 0, "expert.action_spacing_m must be positive"),
         (recipe.data.tasks_per_shard > 0, "data.tasks_per_shard must be positive"),
+        (recipe.data.dagger_tasks > 0, "data.dagger_tasks must be positive"),
         (1 <= recipe.data.jpeg_quality <= 100, "data.jpeg_quality must be in [1, 100]"),
         (all(0 <= t < recipe.flow.sample_steps for s in recipe.grpo.strata for t in s),
          "grpo.strata must index transitions of the flow.sample_steps sampler"),

@@ -18,7 +18,7 @@ def dagger_collect(
     agent: Optional[str] = typer.Option(None, "--agent", help="Roll out a built-in agent instead: oracle, random, forward."),
     recipe: str = typer.Option("smoke", "--recipe", help="Recipe file or bundled name (smoke, cpu, paper)."),
     variant: Optional[str] = typer.Option(None, "--variant", help="Model variant (3d or 2d) to override the recipe's."),
-    tasks: Optional[int] = typer.Option(None, "--tasks", help="Number of training tasks (default: the recipe's data.tasks)."),
+    tasks: Optional[int] = typer.Option(None, "--tasks", help="Number of training tasks (default: the recipe's data.dagger_tasks)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the policy's inference randomness."),
     workers: int = typer.Option(1, "--workers", help="Worker processes; the content does not depend on it."),
     batch_size: int = typer.Option(8, "--batch-size", help="Tasks rolled out together (one policy call per round)."),
@@ -36,7 +36,7 @@ def dagger_collect(
 
         variant = open_checkpoint(policy).variant
     r = load_recipe(recipe, variant)
-    n = r.data.tasks if tasks is None else tasks
+    n = r.data.dagger_tasks if tasks is None else tasks
     index, count = distributed_selection(shard_index, num_shards)
     selection = ShardSelection(index, count)
     if batch_size < 1:

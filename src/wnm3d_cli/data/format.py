@@ -35,7 +35,8 @@ TABLES = ("episodes", "frames", "chunks")
 def data_recipe_view(recipe: Recipe) -> dict[str, Any]:
     """The recipe fields that shape collected data; consumers compare these, not the whole recipe."""
     data = asdict(recipe.data)
-    data.pop("tasks")  # the task count is a flag and is checked on its own
+    for count in ("tasks", "dagger_tasks"):  # task counts are flags and are checked on their own
+        data.pop(count)
     return {"sim": asdict(recipe.sim), "expert": asdict(recipe.expert), "data": data}
 
 
