@@ -52,6 +52,14 @@ def tables(dataset):
     return {name: pq.read_table(dataset / name).to_pylist() for name in ("episodes", "frames", "chunks")}
 
 
+def test_the_task_count_defaults_to_the_recipes_dagger_tasks(tmp_path, recipe_file):
+    text = re.sub(r"(?m)^dagger_tasks = \d+", "dagger_tasks = 1", recipe_file.read_text())
+    one = tmp_path / "one.toml"
+    one.write_text(text)
+    run("dagger-collect", "--agent", "oracle", "--out", tmp_path / "d", "--recipe", one)
+    assert json.loads((tmp_path / "d/meta/info.json").read_text())["tasks"] == 1
+
+
 def test_layout_counts_and_statistics(dataset, tables):
     info = json.loads((dataset / "meta/info.json").read_text())
     assert info["kind"] == "dagger" and info["tasks"] == TASKS and len(info["shards"]) == 2

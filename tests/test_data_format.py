@@ -8,7 +8,9 @@ import pyarrow.parquet as pq
 import pytest
 
 from wnm3d_cli.data import schema
-from wnm3d_cli.data.format import check_schema, manifest_for, prepare_output, read_parquet, shard_ranges
+from wnm3d_cli.data.format import (
+    check_schema, data_recipe_hash, manifest_for, prepare_output, read_parquet, shard_ranges,
+)
 from wnm3d_cli.data.shards import clean, shard_complete, write_shard
 from wnm3d_cli.errors import UserError
 from wnm3d_cli.io import atomic_write_json
@@ -33,6 +35,15 @@ def _frames_table(n=3, kind="astar"):
 def test_shard_ranges_cover_the_tasks_with_fixed_boundaries():
     assert shard_ranges(40, 16) == [(0, 16), (16, 32), (32, 40)]
     assert shard_ranges(48, 16)[:2] == shard_ranges(40, 16)[:2]
+
+
+def test_task_counts_do_not_change_the_data_recipe_hash():
+    # a dataset of 800 A* tasks feeds runs that roll out a different number of DAgger tasks
+    for field, value in (("tasks", 5), ("dagger_tasks", 3)):
+        other = dataclasses.replace(SMOKE, data=dataclasses.replace(SMOKE.data, **{field: value}))
+        assert data_recipe_hash(other) == data_recipe_hash(SMOKE)
+    other = dataclasses.replace(SMOKE, data=dataclasses.replace(SMOKE.data, jpeg_quality=90))
+    assert data_recipe_hash(other) != data_recipe_hash(SMOKE)
 
 
 def test_a_shard_commits_with_its_episodes_table(tmp_path):

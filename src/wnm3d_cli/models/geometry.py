@@ -234,8 +234,6 @@ class Aggregator(nn.Module):
         self.global_blocks = nn.ModuleList(Block(cfg.width, cfg.heads) for _ in range(cfg.depth))
         self.camera_token = nn.Parameter(torch.randn(1, 2, 1, cfg.width) * 1e-6)
         self.register_token = nn.Parameter(torch.randn(1, 2, cfg.registers, cfg.width) * 1e-6)
-        self.register_buffer("_resnet_mean", torch.tensor(_RESNET_MEAN).view(1, 1, 3, 1, 1), persistent=False)
-        self.register_buffer("_resnet_std", torch.tensor(_RESNET_STD).view(1, 1, 3, 1, 1), persistent=False)
 
     def positions(self, hs: int, ws: int, device: torch.device) -> torch.Tensor:
         """[1 + R + hs*ws, 2] (row, col) of one view's tokens: special tokens at 0, patches from 1."""
@@ -248,7 +246,9 @@ class Aggregator(nn.Module):
     def forward(self, frames: torch.Tensor, keep: set[int]) -> dict[int, torch.Tensor]:
         """frames [B, K, 3, S, S] in [-1, 1] -> {pair index: [B, K, P, 2C]} for the pairs in `keep`."""
         b, k, _, h, w = frames.shape
-        x = ((frames + 1.0) * 0.5 - self._resnet_mean.to(frames.dtype)) / self._resnet_std.to(frames.dtype)
+        # constants, not buffers: a model built on the meta device then loads every tensor it has
+        mean, std = (frames.new_tensor(c).view(1, 1, 3, 1, 1) for c in (_RESNET_MEAN, _RESNET_STD))
+        x = ((frames + 1.0) * 0.5 - mean) / std
         patches = self.patch_embed(x.reshape(b * k, 3, h, w))
         hs, ws = h // self.patch_size, w // self.patch_size
         tokens = torch.cat([

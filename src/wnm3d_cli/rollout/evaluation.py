@@ -263,8 +263,8 @@ def _write_plots(plan: EvalPlan, rows: dict[str, dict[str, Any]]) -> list[Path]:
 
 
 def evaluate(plan: EvalPlan, on_episode: Callable[[EpisodeLog, int, int], None] | None = None) -> EvalResult:
-    """Run this shard's missing episodes, then write metrics.json (and the plots) if the whole
-    request is logged."""
+    """Run this shard's missing episodes, then, once the whole request is logged, the plots and
+    last metrics.json: the file a Makefile target waits for must mean everything is there."""
     done = read_log(plan.out, plan.run_id) if (plan.out / EPISODES_FILE).exists() else {}
     todo = [ep for ep in plan.mine() if ep.episode_id not in done]
     agent_for, shared = _agent_source(plan, todo) if todo else (None, None)  # before anything is written
@@ -304,8 +304,8 @@ def evaluate(plan: EvalPlan, on_episode: Callable[[EpisodeLog, int, int], None] 
     metrics, plots = None, []
     if len(logged) == len(wanted):
         metrics = aggregate_rows(list(logged.values()))
-        atomic_write_json(plan.out / METRICS_FILE, metrics)
         if plan.plots:
             plots = _write_plots(plan, logged)
+        atomic_write_json(plan.out / METRICS_FILE, metrics)
     return EvalResult(logged=len(logged), requested=len(wanted), ran=len(todo), metrics=metrics,
                       stats=stats.summary() if todo else None, plots=tuple(plots), videos=tuple(videos))

@@ -133,7 +133,9 @@ def _optimizer(model: nn.Module, lr: float, state: dict[str, Any] | None) -> tor
 def _train_loop(model: nn.Module, batches: Iterable[dict], steps: int, lr: float, seed: int, start_step: int,
                 optimizer_state: dict[str, Any] | None, grad_clip: float, on_step: StepCallback | None,
                 loss_fn: Callable[[dict, torch.Generator], tuple[torch.Tensor, dict[str, float]]],
-                what: str) -> TrainResult:
+                what: str, stop_at: int | None = None) -> TrainResult:
+    """Steps `start_step`..`steps` of a run `steps` long, or only up to `stop_at`: the learning-rate
+    schedule always spans the whole run, so a run stopped early and resumed is the uninterrupted one."""
     if steps < 0 or start_step < 0 or start_step > steps:
         raise UserError(f"{what}: need 0 <= start_step <= steps, got start_step={start_step}, steps={steps}")
     if lr <= 0:
@@ -143,8 +145,9 @@ def _train_loop(model: nn.Module, batches: Iterable[dict], steps: int, lr: float
     losses: list[float] = []
     last: dict[str, float] = {}
     step = start_step
+    end = steps if stop_at is None else min(steps, stop_at)
     it: Iterator[dict] = iter(batches)
-    while step < steps:
+    while step < end:
         try:
             batch = next(it)
         except StopIteration:
@@ -219,8 +222,8 @@ def _video_of(batch) -> torch.Tensor:
 def train_vae(model: CausalVideoVAE, batches: Iterable[dict], steps: int, lr: float, *, seed: int = 0,
               kl_weight: float = 1e-4, ssim_weight: float = 0.2, crop: tuple[int, int] | None = None,
               start_step: int = 0, optimizer_state: dict[str, Any] | None = None, grad_clip: float = 1.0,
-              on_step: StepCallback | None = None) -> TrainResult:
-    """Train the VAE from `start_step` to `steps` (total) on `batches` (one batch per step)."""
+              on_step: StepCallback | None = None, stop_at: int | None = None) -> TrainResult:
+    """Train the VAE from `start_step` to `steps` (total; or `stop_at`) on `batches` (one batch per step)."""
     multiple = model.spatial_stride
 
     def loss_fn(batch, gen):
@@ -228,7 +231,7 @@ def train_vae(model: CausalVideoVAE, batches: Iterable[dict], steps: int, lr: fl
         return vae_loss(model, video, gen, kl_weight=kl_weight, ssim_weight=ssim_weight)
 
     return _train_loop(model, batches, steps, lr, seed, start_step, optimizer_state, grad_clip, on_step,
-                       loss_fn, "VAE pretraining")
+                       loss_fn, "VAE pretraining", stop_at)
 
 
 @torch.no_grad()
@@ -356,8 +359,8 @@ def geometry_loss(model: GeometryEncoder, frames, depth, rel, valid=None, grad_w
 def train_geometry(model: GeometryEncoder, batches: Iterable[dict], steps: int, lr: float, *, seed: int = 0,
                    grad_weight: float = 0.5, pose_weight: float = 1.0, flip: bool = True, start_step: int = 0,
                    optimizer_state: dict[str, Any] | None = None, grad_clip: float = 1.0,
-                   on_step: StepCallback | None = None) -> TrainResult:
-    """Train encoder and heads on simulator depth and pose from `start_step` to `steps` (total)."""
+                   on_step: StepCallback | None = None, stop_at: int | None = None) -> TrainResult:
+    """Train encoder and heads on simulator depth and pose from `start_step` to `steps` (total; or `stop_at`)."""
 
     def loss_fn(batch, gen):
         frames, depth, rel, valid = _geometry_batch(batch)
@@ -367,7 +370,7 @@ def train_geometry(model: GeometryEncoder, batches: Iterable[dict], steps: int, 
         return geometry_loss(model, frames, depth, rel, valid, grad_weight, pose_weight)
 
     return _train_loop(model, batches, steps, lr, seed, start_step, optimizer_state, grad_clip, on_step,
-                       loss_fn, "geometry pretraining")
+                       loss_fn, "geometry pretraining", stop_at)
 
 
 def depth_absrel(pred: torch.Tensor, depth: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:

@@ -21,7 +21,7 @@ from ..errors import UserError
 from ..models.geometry import GeometryEncoder, prepare_geometry_input
 from ..models.vae import CausalVideoVAE
 from ..recipe import Recipe
-from .checkpoint import FINAL, latest_checkpoint, open_checkpoint, prune, save_checkpoint, step_path
+from .checkpoint import FINAL, open_checkpoint, open_run, prune, save_checkpoint, step_path
 from .pretrain import evaluate_geometry, evaluate_vae, fit_latent_stats, train_geometry, train_vae
 
 HOLDOUT_MOD = 10
@@ -74,20 +74,6 @@ def _batches(make: Callable[[int], dict], start: int) -> Iterator[dict]:
         step += 1
 
 
-def _resume(out: Path, module: str, recipe: Recipe):
-    if (out / FINAL / "config.json").exists():
-        return "done", None
-    latest = latest_checkpoint(out)
-    if latest is None:
-        if out.exists() and any(out.iterdir()):
-            raise UserError(f"{out} is not empty and holds no {module} pretraining run; use another --out")
-        return "fresh", None
-    if latest.config.get("module") != module or latest.config.get("recipe_hash") != recipe.hash:
-        raise UserError(f"{out} holds another run ({latest.config.get('module')}, recipe "
-                        f"{latest.config.get('recipe_name')}); use another --out")
-    return "resume", latest
-
-
 def pretrain(module: str, recipe: Recipe, data: Path, out: Path, on_step=None, max_steps: int | None = None) -> dict | None:
     """Train, checkpoint and evaluate one frozen encoder; returns the held-out metrics (None if already done)."""
     reader = DatasetReader(data, recipe, kinds=("astar",))
@@ -97,8 +83,8 @@ def pretrain(module: str, recipe: Recipe, data: Path, out: Path, on_step=None, m
     if cfg.kind != "embedded":
         raise UserError(f"model.{'vae' if module == 'vae' else 'geometry'}.kind is {cfg.kind!r}: only the embedded "
                         f"encoder is pretrained here; load the real weights instead")
-    state, latest = _resume(out, module, recipe)
-    if state == "done":
+    finished, latest = open_run(out, {"module": module, "recipe_hash": recipe.hash})
+    if finished:
         return None
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(recipe.sft.seed)
@@ -133,8 +119,8 @@ def pretrain(module: str, recipe: Recipe, data: Path, out: Path, on_step=None, m
     kwargs = (dict(kl_weight=cfg.kl_weight, ssim_weight=cfg.ssim_weight, crop=cfg.pretrain_crop) if module == "vae"
               else dict(grad_weight=cfg.depth_grad_weight, pose_weight=cfg.pose_weight))
     out.mkdir(parents=True, exist_ok=True)
-    result = train(model, _batches(make, start), stop, cfg.pretrain_lr, seed=seed, start_step=start,
-                   optimizer_state=opt_state, on_step=checkpointing, **kwargs)
+    result = train(model, _batches(make, start), steps, cfg.pretrain_lr, seed=seed, start_step=start,
+                   optimizer_state=opt_state, on_step=checkpointing, stop_at=stop, **kwargs)
     if stop < steps:
         return {"stopped_at": result.step}
     model.eval()
