@@ -128,6 +128,7 @@ $(RES)/baselines/%/metrics.json: | $(WNM3D)
 # ---- the report: rebuilt when any result, training log or report module is newer ----------------
 
 $(RES)/REPORT.md: $(wildcard $(RES)/*/*/*/metrics.json $(CKPT)/*/*/metrics.jsonl $(CKPT)/*/*/final/config.json) \
+		$(wildcard $(DATA)/*/*.ridge.json) \
 		$(wildcard src/wnm3d_cli/report/*.py) | $(WNM3D)
 	$(WNM3D) report $(RUN) --out $@
 

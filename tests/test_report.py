@@ -288,3 +288,22 @@ def test_tick_labels_follow_the_spacing():
     assert labels(0, 1e-4) == ["0", "2.5e-05", "5.0e-05", "7.5e-05", "1.0e-04"]
     assert labels(0.0048, 0.0054) == ["0.0048", "0.0050", "0.0052", "0.0054"]
     assert charts.nice_ticks(1, 8, 5, integer=True) == [2, 4, 6, 8] and charts.nice_ticks(1, 2, 5, integer=True) == [1, 2]
+
+
+def test_flow_ridge_validation_is_reported_beside_the_papers(partial_run):
+    validation = {"clips": 120, "moving_clips": 110, "translation_cosine_mean": 0.8312,
+                  "shuffled_translation_cosine_mean": 0.2049, "positive_cosine_ratio": 0.96,
+                  "yaw_sign_accuracy": 0.7, "translation_rmse_m": 0.3}
+    folder = partial_run / "data" / "3d"
+    folder.mkdir(parents=True)
+    (folder / "records2.ridge.json").write_text(json.dumps({"format": "wnm3d-flow-ridge/1", "validation": validation}))
+    (folder / "dagger1.ridge.json").write_text("{not json")  # a torn file reads as missing
+    summary = collect(partial_run)
+    assert summary["flow_ridges"]["3d"]["records2"]["shuffled_translation_cosine_mean"] == 0.2049
+    assert "translation_rmse_m" not in summary["flow_ridges"]["3d"]["records2"]
+    assert summary["flow_ridges"]["3d"]["dagger1"] is None and summary["flow_ridges"]["2d"]["records2"] is None
+    text = write_report(partial_run).report.read_text()
+    rows = {r[1]: r for r in table_rows(text, "WNM-3D", 7)}
+    assert rows["`records2` (for `stage3`)"][2:] == ["120 (110 moving)", "0.831", "0.205", "0.960", "0.700"]
+    assert rows["`dagger1` (for `stage1grpo`)"][2:] == ["-"] * 5
+    assert "translation cosine 0.81, 0.40 with shuffled pairs" in text

@@ -8,7 +8,8 @@ from __future__ import annotations
 
 from typing import Any, Sequence
 
-from .summary import BASELINES, CONFIGS, FULL, GRPO_STREAMS, METRICS, SPLITS, VARIANTS
+from . import paper
+from .summary import BASELINES, CONFIGS, FULL, GRPO_STREAMS, METRICS, RIDGE_RECORDS, SPLITS, VARIANTS
 
 VARIANT_LABEL = {"3d": "WNM-3D", "2d": "WNM-2D"}
 BASELINE_LABEL = {"random": "Random agent", "forward": "Forward agent", "oracle": "Oracle (A* expert)"}
@@ -121,6 +122,23 @@ def grpo_table(summary: dict[str, Any]) -> list[str]:
                   ["l", "l", "r", "r", "r", "r", "r", "r", "r", "r"])
 
 
+def ridge_table(summary: dict[str, Any]) -> list[str]:
+    rows = []
+    for v in VARIANTS:
+        for records, config in RIDGE_RECORDS.items():
+            r = summary["flow_ridges"][v][records]
+            if r is None:
+                rows.append([VARIANT_LABEL[v], f"`{records}` (for `{config}`)", *[MISSING] * 5])
+                continue
+            rows.append([
+                VARIANT_LABEL[v], f"`{records}` (for `{config}`)", f"{r['clips']} ({r['moving_clips']} moving)",
+                fmt_number(r["translation_cosine_mean"], 3), fmt_number(r["shuffled_translation_cosine_mean"], 3),
+                fmt_number(r["positive_cosine_ratio"], 3), fmt_number(r["yaw_sign_accuracy"], 3),
+            ])
+    return _table(["Model", "Records", "Validation clips", "Translation cosine", "Shuffled pairs",
+                   "Positive-cosine ratio", "Yaw sign accuracy"], rows, ["l", "l", "r", "r", "r", "r", "r"])
+
+
 def render(summary: dict[str, Any], figures: dict[str, str], notes: Sequence[str]) -> str:
     """The whole report; ``figures`` maps a caption to a path relative to REPORT.md."""
     recipe = summary["recipe"] or "unknown"
@@ -157,6 +175,13 @@ def render(summary: dict[str, Any], figures: dict[str, str], notes: Sequence[str
         "the policy ratios should stay near 1 and the clip fractions small.",
         "",
         *grpo_table(summary),
+        "",
+        "Flow-action ridges (`fit-flow-ridge`), validated on clips of episodes held out from the fit. "
+        "*The paper's code on GN-Bench: translation cosine {translation_cosine_mean:.2f}, "
+        "{shuffled_translation_cosine_mean:.2f} with shuffled pairs, positive-cosine ratio {positive_cosine_ratio:.2f}, "
+        "yaw sign accuracy {yaw_sign_accuracy:.2f}.*".format(**paper.FLOW_RIDGE),
+        "",
+        *ridge_table(summary),
         "",
         "## Figures",
         "",

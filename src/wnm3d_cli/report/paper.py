@@ -38,3 +38,11 @@ TABLE2: dict[str, dict[str, dict[str, dict[str, float]]]] = {
         "stage3": _row((7.9, 2.8, 80.7, 75.6, 72.9), (7.9, 4.8, 52.6, 45.9, 42.8)),
     },
 }
+
+# The flow-action ridge as the paper's reference code reports it on GN-Bench (validation clips).
+FLOW_RIDGE: dict[str, float] = {
+    "translation_cosine_mean": 0.81,
+    "shuffled_translation_cosine_mean": 0.40,
+    "positive_cosine_ratio": 0.95,
+    "yaw_sign_accuracy": 0.63,
+}

@@ -58,6 +58,10 @@ GRPO_KEYS = (
     "action_diversity", "ratio_visual_mean", "ratio_action_mean", "clip_frac_visual", "clip_frac_action",
     "grad_norm", "lr",
 )
+# the flow-action ridges of Stage III: data/<variant>/<records>.ridge.json, the records a GRPO run reads
+RIDGE_RECORDS = {"dagger1": "stage1grpo", "records2": "stage3"}
+RIDGE_KEYS = ("clips", "moving_clips", "translation_cosine_mean", "shuffled_translation_cosine_mean",
+              "positive_cosine_ratio", "yaw_sign_accuracy")
 TAIL_FRACTION = 0.1  # "final" values are means over the last 10% of the steps (at least one)
 
 
@@ -145,6 +149,13 @@ def _training(ckpt: Path, config: Config) -> dict[str, Any]:
     return entry
 
 
+def _ridge(path: Path) -> dict[str, Any] | None:
+    doc = _read_json(path)
+    if not isinstance(doc, dict) or not isinstance(doc.get("validation"), dict):
+        return None
+    return {k: doc["validation"].get(k) for k in RIDGE_KEYS}
+
+
 def _recipe_identity(run: Path) -> tuple[str | None, dict[str, str], int | None, list[str]]:
     """Recipe name, recipe hash per variant ("agents" for the baselines) and seed named by the
     evaluation folders, and any disagreement. The variant is part of a recipe's hash, so the two
@@ -184,6 +195,7 @@ def collect(run_dir: str | Path) -> dict[str, Any]:
     methods = {v: {c.name: {s: read_metrics(results / v / c.name / s) for s in SPLITS} for c in CONFIGS}
                for v in VARIANTS}
     training = {v: {c.name: _training(ckpt / v / c.name, c) for c in CONFIGS} for v in VARIANTS}
+    ridges = {v: {r: _ridge(run / "data" / v / f"{r}.ridge.json") for r in RIDGE_RECORDS} for v in VARIANTS}
     missing = []
     for a in BASELINES:
         missing += [f"baseline {a} on {s}" for s in SPLITS if baselines[a][s] is None]
@@ -208,6 +220,7 @@ def collect(run_dir: str | Path) -> dict[str, Any]:
         "baselines": baselines,
         "methods": methods,
         "training": training,
+        "flow_ridges": ridges,
         "missing": missing,
         "issues": issues,
         "paper": {"table1": paper.TABLE1, "table2": paper.TABLE2},
