@@ -10,6 +10,7 @@ and prints one JSON line with both and their ratio. Usage:
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import subprocess
 import sys
@@ -24,8 +25,17 @@ from torch.utils.data import default_collate
 from wnm3d_cli.data.loader import SampleSpec, TrajectorySamples
 from wnm3d_cli.data.reader import DatasetReader
 from wnm3d_cli.models.world_model import build_model
-from wnm3d_cli.recipe import load_recipe
+from wnm3d_cli.recipe import history_token_grid, load_recipe, recipe_from_dict
 from wnm3d_cli.train.objective import world_action_objective
+
+
+def with_history(recipe, k: int):
+    """The recipe at K = k history frames, with the adapter lattice that K implies (validated)."""
+    plain = recipe.to_dict()
+    plain["model"]["history"] = k
+    plain["model"]["adapter"]["lattice"] = list(history_token_grid(dataclasses.replace(
+        recipe, model=dataclasses.replace(recipe.model, history=k))))
+    return recipe_from_dict(plain)
 
 
 def main() -> None:
@@ -33,8 +43,9 @@ def main() -> None:
     parser.add_argument("data", nargs="?")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--samples", type=int, default=64)
+    parser.add_argument("--history", type=int, default=33, help="K (issue 3 asks for 33; the cpu recipe trains with 9)")
     args = parser.parse_args()
-    recipe = load_recipe("cpu")
+    recipe = with_history(load_recipe("cpu"), args.history)
     data = Path(args.data) if args.data else Path(tempfile.mkdtemp()) / "astar"
     if not (data / "meta" / "info.json").exists():
         subprocess.run([sys.executable, "-m", "wnm3d_cli.cli", "collect-astar", "--tasks", "64", "--out", str(data),

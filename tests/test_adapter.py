@@ -236,8 +236,8 @@ def test_sampler_is_local():
 
 
 def test_default_radius_is_one_target_cell():
-    adapter, _, _ = _build("cpu")  # source 33x8x8, lattice 9x2x4
-    assert adapter.offset_radius == pytest.approx((33 / 9, 8 / 2, 8 / 4))
+    adapter, _, _ = _build("cpu")  # source 9x8x8 (K = 9 views of 8x8 patches), lattice 3x2x4
+    assert adapter.offset_radius == pytest.approx((9 / 3, 8 / 2, 8 / 4))
     assert SceneToTokenAdapter(AdapterConfig(lattice=(9, 5, 10)), [4], (9, 3, 20), 4).offset_radius == (1.0, 1.0, 2.0)
 
 
@@ -345,7 +345,7 @@ def _latent_shape(recipe):
             recipe.sim.height // m.vae.spatial_stride, recipe.sim.width // m.vae.spatial_stride)
 
 
-@pytest.mark.parametrize("name,expected", [("smoke", 24), ("cpu", 72), ("paper", 450)])
+@pytest.mark.parametrize("name,expected", [("smoke", 24), ("cpu", 24), ("paper", 450)])
 def test_2d_prefix_length_equals_adapter_lattice(name, expected):
     recipe = load_recipe(name)
     m = recipe.model

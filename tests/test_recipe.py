@@ -42,6 +42,8 @@ def test_unknown_key_is_named():
         ({"model": {"adapter": {"lattice": [1, 2]}}}, "'model.adapter.lattice' must have 3 elements"),
         ({"sim": 3}, "'sim' must be a table"),
         ({"model": {"history": 32}}, "model.history must be 1 \\+ a multiple"),
+        # K = 9 at the paper's frame size: the 2-D prefix is 3x5x10 tokens, the lattice must be too
+        ({"model": {"history": 9}}, r"model.adapter.lattice must equal the WNM-2D history token grid \[3, 5, 10\]"),
     ],
 )
 def test_ill_typed_values_are_named(table, message):

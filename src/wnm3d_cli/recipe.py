@@ -487,6 +487,14 @@ def resolve_recipe_path(path: str | Path) -> Path:
     raise UserError(f"recipe file not found: {path}")
 
 
+def history_token_grid(recipe: Recipe) -> tuple[int, int, int]:
+    """The WNM-2D prefix's token grid: the K history frames' VAE latents, patchified like the DiT's input."""
+    m = recipe.model
+    latents = (1 + (m.history - 1) // m.vae.temporal_stride, recipe.sim.height // m.vae.spatial_stride,
+               recipe.sim.width // m.vae.spatial_stride)
+    return tuple(n // p for n, p in zip(latents, m.dit.patch))  # type: ignore[return-value]
+
+
 def validate(recipe: Recipe) -> None:
     """Cross-field checks a type annotation cannot express."""
     m = recipe.model
@@ -500,6 +508,11 @@ def validate(recipe: Recipe) -> None:
         (recipe.sim.height % m.vae.spatial_stride == 0 and recipe.sim.width % m.vae.spatial_stride == 0,
          "sim.height and sim.width must be multiples of model.vae.spatial_stride"),
         (m.dit.dim % m.dit.heads == 0, "model.dit.dim must be divisible by model.dit.heads"),
+        # both variants condition on prefixes of one length (paper Sec. 3.3): the adapter's lattice
+        # is the 2-D history's token grid, so changing K or the frame size means changing the lattice
+        (tuple(m.adapter.lattice) == history_token_grid(recipe),
+         f"model.adapter.lattice must equal the WNM-2D history token grid {list(history_token_grid(recipe))} "
+         f"(K = {m.history} frames at {recipe.sim.height}x{recipe.sim.width})"),
         (m.adapter.width % m.adapter.heads == 0, "model.adapter.width must be divisible by model.adapter.heads"),
         (recipe.eval.execute_actions <= m.blocks * m.actions_per_block,
          "eval.execute_actions must not exceed the predicted horizon"),
