@@ -498,6 +498,7 @@ def history_token_grid(recipe: Recipe) -> tuple[int, int, int]:
 def validate(recipe: Recipe) -> None:
     """Cross-field checks a type annotation cannot express."""
     m = recipe.model
+    grid = history_token_grid(recipe)
     checks = [
         (m.blocks > 0 and m.actions_per_block > 0, "model.blocks and model.actions_per_block must be positive"),
         (m.action_dims <= m.action_width, "model.action_dims must not exceed model.action_width"),
@@ -510,8 +511,8 @@ def validate(recipe: Recipe) -> None:
         (m.dit.dim % m.dit.heads == 0, "model.dit.dim must be divisible by model.dit.heads"),
         # both variants condition on prefixes of one length (paper Sec. 3.3): the adapter's lattice
         # is the 2-D history's token grid, so changing K or the frame size means changing the lattice
-        (tuple(m.adapter.lattice) == history_token_grid(recipe),
-         f"model.adapter.lattice must equal the WNM-2D history token grid {list(history_token_grid(recipe))} "
+        (tuple(m.adapter.lattice) == grid,
+         f"model.adapter.lattice must equal the WNM-2D history token grid {list(grid)} "
          f"(K = {m.history} frames at {recipe.sim.height}x{recipe.sim.width})"),
         (m.adapter.width % m.adapter.heads == 0, "model.adapter.width must be divisible by model.adapter.heads"),
         (recipe.eval.execute_actions <= m.blocks * m.actions_per_block,
