@@ -209,8 +209,12 @@ class RMSNorm(nn.Module):
         return F.rms_norm(x, (x.shape[-1],), self.weight, self.eps)
 
 
-class SelfAttention(nn.Module):
-    """Multi-head self-attention with qk-norm and RoPE (Wan ``WanSelfAttention``)."""
+class _Attention(nn.Module):
+    """The four projections and two qk-norms that Wan's self- and cross-attention share.
+
+    Parameter names (``q``, ``k``, ``v``, ``o``, ``norm_q``, ``norm_k``) are Wan's own, so real
+    weights load by name into both subclasses.
+    """
 
     def __init__(self, dim: int, heads: int, eps: float):
         super().__init__()
@@ -218,6 +222,14 @@ class SelfAttention(nn.Module):
         self.q, self.k, self.v, self.o = (nn.Linear(dim, dim) for _ in range(4))
         self.norm_q = RMSNorm(dim, eps)
         self.norm_k = RMSNorm(dim, eps)
+
+    def split_heads(self, x: Tensor) -> Tensor:
+        """[B, S, dim] -> [B, S, H, D]."""
+        return x.view(*x.shape[:2], self.heads, self.head_dim)
+
+
+class SelfAttention(_Attention):
+    """Multi-head self-attention with qk-norm and RoPE (Wan ``WanSelfAttention``)."""
 
     def project(self, x: Tensor, freqs: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """q, k, v as [B, H, S, D], rotary positions applied to q and k.
@@ -225,37 +237,26 @@ class SelfAttention(nn.Module):
         The three projections run as one matmul over the concatenated weights (the parameters
         stay separate, as in Wan): one wide GEMM keeps the CPU's matrix units busier than three.
         """
-        b, s, dim = x.shape
+        dim = x.shape[-1]
         weight = torch.cat([self.q.weight, self.k.weight, self.v.weight])
         bias = torch.cat([self.q.bias, self.k.bias, self.v.bias])
         q, k, v = F.linear(x, weight, bias).split(dim, dim=-1)
-        shape = (b, s, self.heads, self.head_dim)
-        q = apply_rope(self.norm_q(q).view(shape), freqs)
-        k = apply_rope(self.norm_k(k).view(shape), freqs)
-        return q.transpose(1, 2), k.transpose(1, 2), v.reshape(shape).transpose(1, 2)
+        q = apply_rope(self.split_heads(self.norm_q(q)), freqs)
+        k = apply_rope(self.split_heads(self.norm_k(k)), freqs)
+        return q.transpose(1, 2), k.transpose(1, 2), self.split_heads(v).transpose(1, 2)
 
 
-class CrossAttention(nn.Module):
+class CrossAttention(_Attention):
     """Attention from the token stream to the clean context G_t (Wan ``WanCrossAttention``)."""
 
-    def __init__(self, dim: int, heads: int, eps: float):
-        super().__init__()
-        self.heads, self.head_dim = heads, dim // heads
-        self.q, self.k, self.v, self.o = (nn.Linear(dim, dim) for _ in range(4))
-        self.norm_q = RMSNorm(dim, eps)
-        self.norm_k = RMSNorm(dim, eps)
-
     def project_context(self, context: Tensor) -> tuple[Tensor, Tensor]:
-        b, n, _ = context.shape
-        k = self.norm_k(self.k(context)).view(b, n, self.heads, self.head_dim).transpose(1, 2)
-        v = self.v(context).view(b, n, self.heads, self.head_dim).transpose(1, 2)
-        return k, v
+        k = self.split_heads(self.norm_k(self.k(context))).transpose(1, 2)
+        return k, self.split_heads(self.v(context)).transpose(1, 2)
 
     def forward(self, x: Tensor, k: Tensor, v: Tensor, key_mask: Tensor) -> Tensor:
-        b, s, _ = x.shape
-        q = self.norm_q(self.q(x)).view(b, s, self.heads, self.head_dim).transpose(1, 2)
+        q = self.split_heads(self.norm_q(self.q(x))).transpose(1, 2)
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=key_mask)
-        return self.o(out.transpose(1, 2).reshape(b, s, -1))
+        return self.o(out.transpose(1, 2).flatten(2))
 
 
 class AttentionPlan(NamedTuple):
