@@ -422,14 +422,15 @@ def test_counterfactual_branches_share_noise_until_the_intervention():
         sde_sample(fn, video0, action0, sigmas, noises[:-1], **kw)
 
 
-def test_replay_log_prob_matches_record_and_carries_gradients():
+@pytest.mark.parametrize("guide_action", [False, True])
+def test_replay_log_prob_matches_record_and_carries_gradients(guide_action):
     sigmas = inference_sigmas(16)
     g = torch.Generator().manual_seed(14)
     video0 = torch.randn(B, C, T_LAT, H, W, generator=g)
     action0 = torch.randn(B, BLOCKS * APB, WIDTH, generator=g)
     noises = draw_sde_noises(16, video0.shape, action0.shape, g)
     fn = _tiny_policy()
-    kw = dict(blocks=BLOCKS, eta_video=0.7, eta_action=0.2, action_dims=DIMS)
+    kw = dict(blocks=BLOCKS, eta_video=0.7, eta_action=0.2, action_dims=DIMS, guide_action=guide_action)
 
     def uncond(video, action, sb):
         return torch.zeros_like(video), torch.zeros_like(action)
@@ -442,6 +443,10 @@ def test_replay_log_prob_matches_record_and_carries_gradients():
         lv, la = replay_log_prob(fn, t, cfg_scale=3.0, uncond_fn=uncond, **kw)
         torch.testing.assert_close(lv, t.logp_video, rtol=1e-5, atol=1e-4)
         torch.testing.assert_close(la, t.logp_action, rtol=1e-5, atol=1e-4)
+        # the action density depends on whether the action branch is guided, the visual one does not
+        lv_other, la_other = replay_log_prob(fn, t, cfg_scale=3.0, uncond_fn=uncond, **{**kw, "guide_action": not guide_action})
+        torch.testing.assert_close(lv_other, lv, rtol=0, atol=0)
+        assert not torch.allclose(la_other, la, rtol=1e-3, atol=1e-3)
     theta = torch.tensor(1.0, requires_grad=True)
 
     def param_fn(video, action, sb):

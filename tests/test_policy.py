@@ -263,6 +263,18 @@ def test_plan_is_the_training_encoding_and_the_guided_ode(policies):
     assert np.allclose(np.stack([p.normalized for p in plans]), action.numpy(), rtol=0, atol=1e-5)
     assert np.allclose(np.stack([p.latents.numpy() for p in plans]), video.numpy(), rtol=0, atol=1e-5)
 
+    # flow.guide_actions: the same sampler with guidance on the action branch as well
+    guided_recipe = dataclasses.replace(policy.recipe, flow=dataclasses.replace(flow, guide_actions=True))
+    guided = WnmPolicy(model, policy.normalizer, guided_recipe, policy.device).plan(reqs)
+    with torch.inference_mode():
+        fn, uncond_fn = model.guided_velocity_fns(cond.prefix, cond.context, flow.cfg_scale)
+        video_g, action_g = ode_sample(fn, video0, action0, inference_sigmas(flow.sample_steps, flow.shift),
+                                       blocks=model.blocks, cfg_scale=flow.cfg_scale, uncond_fn=uncond_fn,
+                                       guide_action=True, video_block0=cond.video_latents[:, :, :1])
+    assert np.allclose(np.stack([p.normalized for p in guided]), action_g.numpy(), rtol=0, atol=1e-5)
+    assert np.allclose(np.stack([p.latents.numpy() for p in guided]), video_g.numpy(), rtol=0, atol=1e-5)
+    assert not np.allclose(action_g.numpy(), action.numpy(), rtol=0, atol=1e-3)
+
 
 def test_decoding_uses_the_checkpoint_quantiles_exactly(policies):
     pa, pb = policies

@@ -187,6 +187,8 @@ class FlowConfig:
     cfg_scale: float = 5.0
     cond_dropout: float = 0.1
     action_loss_weight: float = 1.0  # lambda_a
+    # CFG on the action branch too (v_u + s (v_c - v_u)); the paper's code guides the video only
+    guide_actions: bool = False
 
 
 @dataclass(frozen=True)

@@ -285,7 +285,7 @@ class WnmPolicy:
             fn, uncond_fn = paired_velocity_fns(model, prefix, context, flow.cfg_scale)
             video, action = ode_sample(fn, video_init, action_init, inference_sigmas(flow.sample_steps, flow.shift),
                                        blocks=model.blocks, cfg_scale=flow.cfg_scale, uncond_fn=uncond_fn,
-                                       guide_action=False, video_block0=block0)
+                                       guide_action=flow.guide_actions, video_block0=block0)
         normalized = action.float().cpu().numpy()
         latents = video.float().cpu()
         physical = decode_actions(self.normalizer, normalized)

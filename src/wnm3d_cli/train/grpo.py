@@ -246,7 +246,8 @@ class GrpoTrainer:
                                       differentiable=True)
         return replay_log_prob(fn, transition, blocks=self.model.blocks, eta_video=g.eta_visual,
                                eta_action=g.eta_action, action_dims=self.recipe.model.action_dims,
-                               cfg_scale=flow.cfg_scale, uncond_fn=ufn, reduction=g.log_prob_reduction)
+                               cfg_scale=flow.cfg_scale, uncond_fn=ufn, guide_action=flow.guide_actions,
+                               reduction=g.log_prob_reduction)
 
     def _sample(self, update: int, ids: list[int], prefix, context, block0, taus: list[int]):
         """The counterfactual groups of this update (call under no_grad)."""
@@ -259,7 +260,8 @@ class GrpoTrainer:
             fn, bfn, video_init, action_init, inference_sigmas(flow.sample_steps, flow.shift), shared, taus,
             branch, branches=h, blocks=model.blocks, eta_video=g.eta_visual, eta_action=g.eta_action,
             action_dims=self.recipe.model.action_dims, cfg_scale=flow.cfg_scale, uncond_fn=ufn,
-            branch_uncond_fn=bufn, video_block0=block0, reduction=g.log_prob_reduction)
+            branch_uncond_fn=bufn, guide_action=flow.guide_actions, video_block0=block0,
+            reduction=g.log_prob_reduction)
 
     def _score(self, conds: list[Condition], trajectory) -> dict[str, np.ndarray]:
         """Reward arrays of one stratum: visual [N, H], nav/stop [N, H, B], nav_valid [N, H, B], actions."""
