@@ -1,0 +1,119 @@
+"""Open-loop probe of a policy checkpoint on expert demonstrations: does it read its instruction?
+
+Closed-loop SR says *that* a policy fails; this says *where*. For ``--episodes`` demonstrations of
+an A* dataset it plans at two states of each, the start (t = 0, where the expert usually turns in
+place toward its route, as the instruction's first clause says) and a random state along the
+route, and compares the first executed chunk (8 actions, summed) with the expert's:
+
+  yaw sign     share of states where the expert turns (|yaw| > 0.3 rad over the chunk) whose
+               predicted turn has the same sign (0.5 is chance)
+  yaw corr     correlation of predicted and expert yaw over all states
+  fwd |err|    mean absolute error of the forward displacement (m)
+
+once with the recipe's guidance and once with ``flow.guide_actions`` flipped. Instruction
+sensitivity: how far the t = 0 yaw moves when the instructions are permuted among the same views,
+against how far it moves for a new noise seed. A policy that ignores its instruction moves less
+under the permutation than under new noise.
+
+    .venv/bin/python benchmarks/probe_policy.py --policy runs/cpu/ckpt/3d/stage1 \
+        --data runs/cpu/data/astar [--episodes 48] [--seed 0] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+
+import numpy as np
+
+from wnm3d_cli.data.loader import history_indices
+from wnm3d_cli.data.reader import DatasetReader
+from wnm3d_cli.rollout.policy import PlanRequest, WnmPolicy, inspect_policy
+from wnm3d_cli.sim.geometry import local_increments
+
+CHUNK = 8  # the actions a replanning step executes
+TURN_RAD = 0.3  # an expert chunk turning more than this counts as a turn
+
+
+def probe_states(reader: DatasetReader, history: int, episodes: int, seed: int):
+    """(requests, expert chunk sums [N, 3], kinds) for a start and a random later state per demonstration."""
+    rng = np.random.default_rng(seed)
+    requests, expert, kinds = [], [], []
+    for ep in rng.choice(len(reader), min(episodes, len(reader)), replace=False):
+        ep = int(ep)
+        info, poses = reader.episode(ep), reader.poses(ep)
+        n = info["num_frames"]
+        for kind, t in (("start", 0), ("route", int(rng.integers(1, max(n - CHUNK, 2))))):
+            frames = reader.rgb(ep, history_indices(t, history))
+            requests.append(PlanRequest(frames, frames[-1], info["instruction"], seed * 100_003 + ep * 101 + t))
+            expert.append(local_increments(poses, t, CHUNK).sum(0))
+            kinds.append(kind)
+    return requests, np.stack(expert), np.array(kinds)
+
+
+def chunk_sums(policy: WnmPolicy, requests) -> np.ndarray:
+    return np.stack([p.actions[:CHUNK].sum(0) for p in policy.plan(requests)])
+
+
+def agreement(pred: np.ndarray, expert: np.ndarray) -> dict:
+    turn = np.abs(expert[:, 2]) > TURN_RAD
+    return {
+        "states": int(len(pred)),
+        "turns": int(turn.sum()),
+        "yaw_sign": float((np.sign(pred[turn, 2]) == np.sign(expert[turn, 2])).mean()) if turn.any() else None,
+        "yaw_corr": float(np.corrcoef(pred[:, 2], expert[:, 2])[0, 1]),
+        "fwd_abs_err_m": float(np.abs(pred[:, 0] - expert[:, 0]).mean()),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--policy", required=True, help="checkpoint folder")
+    parser.add_argument("--data", required=True, help="an A* dataset of the policy's recipe")
+    parser.add_argument("--episodes", type=int, default=48)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args()
+
+    spec = inspect_policy(args.policy)
+    base = WnmPolicy.load(spec, "cpu")
+    reader = DatasetReader(args.data, spec.recipe, kinds=("astar",))
+    requests, expert, kinds = probe_states(reader, base.history, args.episodes, args.seed)
+
+    report: dict = {"policy": str(spec.path), "episodes": int((kinds == "start").sum())}
+    for guide in (base.recipe.flow.guide_actions, not base.recipe.flow.guide_actions):
+        recipe = dataclasses.replace(base.recipe, flow=dataclasses.replace(base.recipe.flow, guide_actions=guide))
+        policy = WnmPolicy(base.model, base.normalizer, recipe, base.device)
+        pred = chunk_sums(policy, requests)
+        report[f"guide_actions={str(guide).lower()}"] = {k: agreement(pred[kinds == k], expert[kinds == k])
+                                                          for k in ("start", "route")}
+        if guide == base.recipe.flow.guide_actions:
+            starts = [r for r, k in zip(requests, kinds) if k == "start"]
+            own = pred[kinds == "start", 2]
+            texts = [r.instruction for r in starts]
+            shift = max(1, len(starts) // 3)
+            permuted = [dataclasses.replace(r, instruction=texts[(i + shift) % len(texts)]) for i, r in enumerate(starts)]
+            renoised = [dataclasses.replace(r, seed=r.seed + 1) for r in starts]
+            report["instruction_sensitivity"] = {
+                "yaw_shift_permuted_instructions": float(np.abs(chunk_sums(policy, permuted)[:, 2] - own).mean()),
+                "yaw_shift_new_noise": float(np.abs(chunk_sums(policy, renoised)[:, 2] - own).mean()),
+                "expert_yaw_spread": float(np.abs(expert[kinds == "start", 2] - expert[kinds == "start", 2].mean()).mean()),
+            }
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return
+    print(f"{report['policy']}: {report['episodes']} demonstrations, first {CHUNK} actions summed")
+    for key, rows in report.items():
+        if key.startswith("guide_actions"):
+            for kind, r in rows.items():
+                sign = "n/a" if r["yaw_sign"] is None else f"{r['yaw_sign']:.2f}"
+                print(f"  {key:20s} {kind:6s} yaw sign {sign} (of {r['turns']} turns)  yaw corr {r['yaw_corr']:+.2f}"
+                      f"  fwd |err| {r['fwd_abs_err_m']:.2f} m")
+    s = report["instruction_sensitivity"]
+    print(f"  t = 0 yaw moves {s['yaw_shift_permuted_instructions']:.2f} rad under permuted instructions, "
+          f"{s['yaw_shift_new_noise']:.2f} under new noise (expert spread {s['expert_yaw_spread']:.2f})")
+
+
+if __name__ == "__main__":
+    main()
