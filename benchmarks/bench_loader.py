@@ -25,17 +25,17 @@ from torch.utils.data import default_collate
 from wnm3d_cli.data.loader import SampleSpec, TrajectorySamples
 from wnm3d_cli.data.reader import DatasetReader
 from wnm3d_cli.models.world_model import build_model
-from wnm3d_cli.recipe import history_token_grid, load_recipe, recipe_from_dict
+from wnm3d_cli.recipe import history_token_grid, load_recipe, validate
 from wnm3d_cli.train.objective import world_action_objective
 
 
 def with_history(recipe, k: int):
     """The recipe at K = k history frames, with the adapter lattice that K implies (validated)."""
-    plain = recipe.to_dict()
-    plain["model"]["history"] = k
-    plain["model"]["adapter"]["lattice"] = list(history_token_grid(dataclasses.replace(
-        recipe, model=dataclasses.replace(recipe.model, history=k))))
-    return recipe_from_dict(plain)
+    at_k = dataclasses.replace(recipe, model=dataclasses.replace(recipe.model, history=k))
+    adapter = dataclasses.replace(at_k.model.adapter, lattice=history_token_grid(at_k))
+    at_k = dataclasses.replace(at_k, model=dataclasses.replace(at_k.model, adapter=adapter))
+    validate(at_k)
+    return at_k
 
 
 def main() -> None:

@@ -82,24 +82,26 @@ def main() -> None:
     requests, expert, kinds = probe_states(reader, base.history, args.episodes, args.seed)
 
     report: dict = {"policy": str(spec.path), "episodes": int((kinds == "start").sum())}
-    for guide in (base.recipe.flow.guide_actions, not base.recipe.flow.guide_actions):
+    own = base.recipe.flow.guide_actions
+    preds = {}
+    for guide in (own, not own):
         recipe = dataclasses.replace(base.recipe, flow=dataclasses.replace(base.recipe.flow, guide_actions=guide))
-        policy = WnmPolicy(base.model, base.normalizer, recipe, base.device)
-        pred = chunk_sums(policy, requests)
-        report[f"guide_actions={str(guide).lower()}"] = {k: agreement(pred[kinds == k], expert[kinds == k])
+        preds[guide] = chunk_sums(WnmPolicy(base.model, base.normalizer, recipe, base.device), requests)
+        report[f"guide_actions={str(guide).lower()}"] = {k: agreement(preds[guide][kinds == k], expert[kinds == k])
                                                           for k in ("start", "route")}
-        if guide == base.recipe.flow.guide_actions:
-            starts = [r for r, k in zip(requests, kinds) if k == "start"]
-            own = pred[kinds == "start", 2]
-            texts = [r.instruction for r in starts]
-            shift = max(1, len(starts) // 3)
-            permuted = [dataclasses.replace(r, instruction=texts[(i + shift) % len(texts)]) for i, r in enumerate(starts)]
-            renoised = [dataclasses.replace(r, seed=r.seed + 1) for r in starts]
-            report["instruction_sensitivity"] = {
-                "yaw_shift_permuted_instructions": float(np.abs(chunk_sums(policy, permuted)[:, 2] - own).mean()),
-                "yaw_shift_new_noise": float(np.abs(chunk_sums(policy, renoised)[:, 2] - own).mean()),
-                "expert_yaw_spread": float(np.abs(expert[kinds == "start", 2] - expert[kinds == "start", 2].mean()).mean()),
-            }
+
+    # instruction sensitivity, under the checkpoint's own guidance
+    starts = [r for r, k in zip(requests, kinds) if k == "start"]
+    start_yaw, expert_yaw = preds[own][kinds == "start", 2], expert[kinds == "start", 2]
+    texts = [r.instruction for r in starts]
+    shift = max(1, len(starts) // 3)
+    permuted = [dataclasses.replace(r, instruction=texts[(i + shift) % len(texts)]) for i, r in enumerate(starts)]
+    renoised = [dataclasses.replace(r, seed=r.seed + 1) for r in starts]
+    report["instruction_sensitivity"] = {
+        "yaw_shift_permuted_instructions": float(np.abs(chunk_sums(base, permuted)[:, 2] - start_yaw).mean()),
+        "yaw_shift_new_noise": float(np.abs(chunk_sums(base, renoised)[:, 2] - start_yaw).mean()),
+        "expert_yaw_spread": float(np.abs(expert_yaw - expert_yaw.mean()).mean()),
+    }
     if args.json:
         print(json.dumps(report, indent=2))
         return
