@@ -3,7 +3,7 @@
 Closed-loop SR says *that* a policy fails; this says *where*. For ``--episodes`` demonstrations of
 an A* dataset it plans at two states of each, the start (t = 0, where the expert usually turns in
 place toward its route, as the instruction's first clause says) and a random state along the
-route, and compares the first executed chunk (8 actions, summed) with the expert's:
+route, and compares the first executed chunk (`eval.execute_actions`, summed) with the expert's:
 
   yaw sign     share of states where the expert turns (|yaw| > 0.3 rad over the chunk) whose
                predicted turn has the same sign (0.5 is chance)
@@ -32,11 +32,10 @@ from wnm3d_cli.data.reader import DatasetReader
 from wnm3d_cli.rollout.policy import PlanRequest, WnmPolicy, inspect_policy
 from wnm3d_cli.sim.geometry import local_increments
 
-CHUNK = 8  # the actions a replanning step executes
 TURN_RAD = 0.3  # an expert chunk turning more than this counts as a turn
 
 
-def probe_states(reader: DatasetReader, history: int, episodes: int, seed: int):
+def probe_states(reader: DatasetReader, history: int, chunk: int, episodes: int, seed: int):
     """(requests, expert chunk sums [N, 3], kinds) for a start and a random later state per demonstration."""
     rng = np.random.default_rng(seed)
     requests, expert, kinds = [], [], []
@@ -44,16 +43,18 @@ def probe_states(reader: DatasetReader, history: int, episodes: int, seed: int):
         ep = int(ep)
         info, poses = reader.episode(ep), reader.poses(ep)
         n = info["num_frames"]
-        for kind, t in (("start", 0), ("route", int(rng.integers(1, max(n - CHUNK, 2))))):
+        for kind, t in (("start", 0), ("route", int(rng.integers(1, max(n - chunk, 2))))):
             frames = reader.rgb(ep, history_indices(t, history))
             requests.append(PlanRequest(frames, frames[-1], info["instruction"], seed * 100_003 + ep * 101 + t))
-            expert.append(local_increments(poses, t, CHUNK).sum(0))
+            expert.append(local_increments(poses, t, chunk).sum(0))
             kinds.append(kind)
     return requests, np.stack(expert), np.array(kinds)
 
 
 def chunk_sums(policy: WnmPolicy, requests) -> np.ndarray:
-    return np.stack([p.actions[:CHUNK].sum(0) for p in policy.plan(requests)])
+    """The first executed chunk of each plan, summed (what the harness runs before replanning)."""
+    chunk = policy.recipe.eval.execute_actions
+    return np.stack([p.actions[:chunk].sum(0) for p in policy.plan(requests)])
 
 
 def agreement(pred: np.ndarray, expert: np.ndarray) -> dict:
@@ -79,7 +80,8 @@ def main() -> None:
     spec = inspect_policy(args.policy)
     base = WnmPolicy.load(spec, "cpu")
     reader = DatasetReader(args.data, spec.recipe, kinds=("astar",))
-    requests, expert, kinds = probe_states(reader, base.history, args.episodes, args.seed)
+    chunk = base.recipe.eval.execute_actions
+    requests, expert, kinds = probe_states(reader, base.history, chunk, args.episodes, args.seed)
 
     report: dict = {"policy": str(spec.path), "episodes": int((kinds == "start").sum())}
     own = base.recipe.flow.guide_actions
@@ -105,7 +107,7 @@ def main() -> None:
     if args.json:
         print(json.dumps(report, indent=2))
         return
-    print(f"{report['policy']}: {report['episodes']} demonstrations, first {CHUNK} actions summed")
+    print(f"{report['policy']}: {report['episodes']} demonstrations, first {chunk} actions summed")
     for key, rows in report.items():
         if key.startswith("guide_actions"):
             for kind, r in rows.items():

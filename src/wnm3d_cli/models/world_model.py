@@ -22,8 +22,8 @@ current frame's latent V_0 and its image tokens stay. This mirrors Wan/DreamZero
 guidance (the negative branch changes the text, keeps the image conditioning) and the paper's code,
 which guides the video branch (scale 5) and steps actions with the conditional velocity (the
 samplers' ``guide_action=False``; the recipe's ``flow.guide_actions`` guides the actions too).
-Training drops the same tokens with probability
-``flow.cond_dropout`` so that the unconditional velocity is learned.
+Training drops the same tokens with probability ``flow.cond_dropout`` so that the unconditional
+velocity is learned.
 """
 
 from __future__ import annotations

@@ -8,10 +8,9 @@ from the history, context G_t from I_t and the instruction, block zero V_0 = VAE
 The future visual latents and the 32 actions start from Gaussian noise and are sampled jointly by
 the 16-step ODE with classifier-free guidance on the video branch (actions step with the
 conditional velocity, as the world model documents, unless the recipe's ``flow.guide_actions``
-guides them too; both branches run in one DiT call,
-:func:`paired_velocity_fns`). The 32 normalised actions are decoded with the
-checkpoint's own quantiles (eq. app_action_denormalization); the harness executes the first 8 and
-applies the STOP rules.
+guides them too; both branches run in one DiT call, :func:`paired_velocity_fns`). The 32
+normalised actions are decoded with the checkpoint's own quantiles (eq.
+app_action_denormalization); the harness executes the first 8 and applies the STOP rules.
 
 The initial noise of every plan comes from a generator seeded by (inference seed, episode id,
 replanning index), so a plan does not depend on which other episodes share its batch or shard.
