@@ -13,6 +13,7 @@ import torch
 from wnm3d_cli.errors import UserError
 from wnm3d_cli.models.geometry import (
     GeometryEncoder,
+    GeometryOutput,
     apply_rope_2d,
     pose_decoding,
     pose_encoding,
@@ -221,6 +222,40 @@ def test_depth_metrics_by_hand():
     # a ramp error: diff = [[0, 1], [0, 1]] -> L1 0.5, |d/dx| = 1, |d/dy| = 0
     logp = t.log() + torch.tensor([[[0.0, 1.0], [0.0, 1.0]]])
     assert depth_loss(logp, t, grad_weight=0.5).item() == pytest.approx(0.5 + 0.5 * (1.0 + 0.0), rel=1e-6)
+
+
+class _FixedOutputs(torch.nn.Module):
+    """Stands in for an encoder: answers every batch with the same depth and pose."""
+
+    def __init__(self, depth, pose):
+        super().__init__()
+        self.depth, self.pose = depth, pose
+
+    def forward(self, frames):
+        return GeometryOutput(levels=[], depth=self.depth, log_depth=self.depth.log(), pose=self.pose)
+
+
+def test_geometry_evaluation_reports_the_trivial_baselines_by_hand():
+    # views at (0, 0, 0), (1, 0, 0), (0, 2, 90 deg): relative to view 0 they are the same
+    pose = torch.tensor([[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 2.0, math.pi / 2]]])
+    depth = torch.tensor([[1.0, 2.0], [4.0, 8.0]]).expand(1, 3, 2, 2).contiguous()
+    batch = {"frames": torch.zeros(1, 3, 3, 2, 2), "depth": depth, "pose": pose}
+    exact = _FixedOutputs(2 * depth, pose_encoding(relative_poses(pose)))
+    m = evaluate_geometry(exact, [batch])
+    assert m["depth_absrel"] == pytest.approx(1.0)  # twice the truth everywhere
+    assert m["pose_translation_error_m"] == pytest.approx(0.0, abs=1e-6)
+    assert m["pose_yaw_error_deg"] == pytest.approx(0.0, abs=1e-4)
+    # identity predicts no motion: views 1 and 2 miss by 1 m and 2 m, 0 deg and 90 deg
+    assert m["pose_translation_error_identity_m"] == pytest.approx(1.5)
+    assert m["pose_yaw_error_identity_deg"] == pytest.approx(45.0)
+    # the constant is the lower median of {1, 2, 4, 8} x 3 views, 2: (1/1 + 0 + 2/4 + 6/8) / 4
+    assert m["depth_absrel_constant"] == pytest.approx(0.5625)
+    assert m["views"] == 3
+    # a pose head stuck at identity scores exactly the baseline
+    stuck = evaluate_geometry(_FixedOutputs(depth, pose_encoding(torch.zeros(1, 3, 3))), [batch])
+    assert stuck["pose_translation_error_m"] == pytest.approx(stuck["pose_translation_error_identity_m"])
+    assert stuck["pose_yaw_error_deg"] == pytest.approx(stuck["pose_yaw_error_identity_deg"])
+    assert stuck["depth_absrel"] == pytest.approx(0.0)
 
 
 def test_pose_errors_by_hand():

@@ -307,3 +307,22 @@ def test_flow_ridge_validation_is_reported_beside_the_papers(partial_run):
     assert rows["`records2` (for `stage3`)"][2:] == ["120 (110 moving)", "0.831", "0.205", "0.960", "0.700"]
     assert rows["`dagger1` (for `stage1grpo`)"][2:] == ["-"] * 5
     assert "translation cosine 0.81, 0.40 with shuffled pairs" in text
+
+
+def test_frozen_encoder_scores_are_reported_beside_their_baselines(partial_run):
+    geometry = {"depth_absrel": 0.4719, "depth_absrel_constant": 0.574, "pose_translation_error_m": 2.419,
+                "pose_translation_error_identity_m": 2.409, "pose_yaw_error_deg": 74.44,
+                "pose_yaw_error_identity_deg": 73.15, "views": 512.0}
+    folder = partial_run / "ckpt" / "geometry" / "final"
+    folder.mkdir(parents=True)
+    (folder / "config.json").write_text(json.dumps({"module": "geometry", "evaluation": geometry}))
+    summary = collect(partial_run)
+    assert summary["encoders"]["geometry"]["pose_yaw_error_identity_deg"] == 73.15
+    assert "views" not in summary["encoders"]["geometry"]
+    assert summary["encoders"]["vae"] is None  # not pretrained yet
+    text = write_report(partial_run).report.read_text()
+    rows = {r[1]: r[2:] for r in table_rows(text, "Geometry", 4)}
+    assert rows["depth AbsRel (a constant depth)"] == ["0.472", "0.574"]
+    assert rows["pose translation error, m (identity pose)"] == ["2.42", "2.41"]
+    assert rows["pose yaw error, deg (identity pose)"] == ["74.4", "73.2"]
+    assert table_rows(text, "VAE", 4) == [["VAE", "PSNR (dB) / SSIM", "- / -", "-"]]

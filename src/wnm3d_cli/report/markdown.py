@@ -1,5 +1,5 @@
 """REPORT.md text from a run summary: the paper's Table 1 and Table 2 layouts with the paper's
-numbers beside ours, training and Stage-III tables, figures and notes.
+numbers beside ours, training, frozen-encoder and Stage-III tables, figures and notes.
 
 Pure text formatting of the summary, so the same summary always gives the same bytes.
 """
@@ -139,6 +139,21 @@ def ridge_table(summary: dict[str, Any]) -> list[str]:
                    "Positive-cosine ratio", "Yaw sign accuracy"], rows, ["l", "l", "r", "r", "r", "r", "r"])
 
 
+def encoder_table(summary: dict[str, Any]) -> list[str]:
+    """The frozen encoders' held-out scores beside what a predictor that ignores the pixels scores."""
+    vae, geo = summary["encoders"]["vae"] or {}, summary["encoders"]["geometry"] or {}
+    rows = [
+        ["VAE", "PSNR (dB) / SSIM", f"{fmt_number(vae.get('psnr'), 2)} / {fmt_number(vae.get('ssim'), 3)}", MISSING],
+        ["Geometry", "depth AbsRel (a constant depth)", fmt_number(geo.get("depth_absrel"), 3),
+         fmt_number(geo.get("depth_absrel_constant"), 3)],
+        ["Geometry", "pose translation error, m (identity pose)", fmt_number(geo.get("pose_translation_error_m"), 2),
+         fmt_number(geo.get("pose_translation_error_identity_m"), 2)],
+        ["Geometry", "pose yaw error, deg (identity pose)", fmt_number(geo.get("pose_yaw_error_deg"), 1),
+         fmt_number(geo.get("pose_yaw_error_identity_deg"), 1)],
+    ]
+    return _table(["Encoder", "Held-out measure (baseline)", "Pretrained", "Baseline"], rows, ["l", "l", "r", "r"])
+
+
 def render(summary: dict[str, Any], figures: dict[str, str], notes: Sequence[str]) -> str:
     """The whole report; ``figures`` maps a caption to a path relative to REPORT.md."""
     recipe = summary["recipe"] or "unknown"
@@ -168,6 +183,11 @@ def render(summary: dict[str, Any], figures: dict[str, str], notes: Sequence[str
         "Losses from each checkpoint folder's `metrics.jsonl`; final values are means over the last 10% of the steps.",
         "",
         *training_table(summary),
+        "",
+        "The frozen encoders on episodes held out from their pretraining (`pretrain-vae`, `pretrain-geo`). "
+        "A score at its baseline means the encoder carries none of that quantity into the prefix.",
+        "",
+        *encoder_table(summary),
         "",
         "## Stage III diagnostics",
         "",

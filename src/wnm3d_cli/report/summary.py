@@ -62,6 +62,13 @@ GRPO_KEYS = (
 RIDGE_RECORDS = {"dagger1": "stage1grpo", "records2": "stage3"}
 RIDGE_KEYS = ("clips", "moving_clips", "translation_cosine_mean", "shuffled_translation_cosine_mean",
               "positive_cosine_ratio", "yaw_sign_accuracy")
+# the frozen encoders' held-out scores (ckpt/<name>/final/config.json "evaluation"), each with the
+# score of a predictor that learned nothing, where pretraining reports one
+ENCODER_KEYS = {
+    "vae": ("psnr", "ssim"),
+    "geometry": ("depth_absrel", "depth_absrel_constant", "pose_translation_error_m",
+                 "pose_translation_error_identity_m", "pose_yaw_error_deg", "pose_yaw_error_identity_deg"),
+}
 TAIL_FRACTION = 0.1  # "final" values are means over the last 10% of the steps (at least one)
 
 
@@ -156,6 +163,14 @@ def _ridge(path: Path) -> dict[str, Any] | None:
     return {k: doc["validation"].get(k) for k in RIDGE_KEYS}
 
 
+def _encoder(ckpt: Path, name: str) -> dict[str, float | None] | None:
+    final = _read_json(ckpt / name / "final" / "config.json")
+    scores = final.get("evaluation") if isinstance(final, dict) else None
+    if not isinstance(scores, dict):
+        return None
+    return {k: _finite(scores.get(k)) for k in ENCODER_KEYS[name]}
+
+
 def _recipe_identity(run: Path) -> tuple[str | None, dict[str, str], int | None, list[str]]:
     """Recipe name, recipe hash per variant ("agents" for the baselines) and seed named by the
     evaluation folders, and any disagreement. The variant is part of a recipe's hash, so the two
@@ -196,6 +211,7 @@ def collect(run_dir: str | Path) -> dict[str, Any]:
                for v in VARIANTS}
     training = {v: {c.name: _training(ckpt / v / c.name, c) for c in CONFIGS} for v in VARIANTS}
     ridges = {v: {r: _ridge(run / "data" / v / f"{r}.ridge.json") for r in RIDGE_RECORDS} for v in VARIANTS}
+    encoders = {name: _encoder(ckpt, name) for name in ENCODER_KEYS}
     missing = []
     for a in BASELINES:
         missing += [f"baseline {a} on {s}" for s in SPLITS if baselines[a][s] is None]
@@ -221,6 +237,7 @@ def collect(run_dir: str | Path) -> dict[str, Any]:
         "methods": methods,
         "training": training,
         "flow_ridges": ridges,
+        "encoders": encoders,
         "missing": missing,
         "issues": issues,
         "paper": {"table1": paper.TABLE1, "table2": paper.TABLE2},

@@ -391,24 +391,45 @@ def pose_errors(pred: torch.Tensor, rel: torch.Tensor) -> tuple[torch.Tensor, to
 
 @torch.no_grad()
 def evaluate_geometry(model: GeometryEncoder, batches: Iterable[dict]) -> dict[str, float]:
-    """Held-out depth AbsRel (mean over views) and pose errors (mean over views 1..K-1)."""
+    """Held-out depth AbsRel (mean over views) and pose errors (mean over views 1..K-1), each beside
+    the score of a predictor that learned nothing from the pixels.
+
+    The baselines make the numbers readable: a pose head that outputs identity (no motion from
+    view 0) scores `pose_*_identity`, and one constant depth (the median of the first held-out
+    batch, an optimistic constant) scores `depth_absrel_constant`. An encoder at its baseline
+    carries no geometry into the adapter's tokens, whatever its training loss says.
+    """
     model.eval()
-    absrel_sum = t_sum = y_sum = 0.0
+    absrel_sum = constant_sum = t_sum = y_sum = t_id_sum = y_id_sum = 0.0
     n_views = n_poses = 0
+    constant = None
     for batch in batches:
         frames, depth, rel, valid = _geometry_batch(batch)
         out = model(frames)
         a = depth_absrel(out.depth, depth, valid)
         absrel_sum += float(a.sum())
         n_views += a.numel()
-        trans, yaw = pose_errors(out.pose, rel.to(out.pose.dtype))
+        if constant is None:
+            constant = torch.nanmedian(torch.where(valid_depth(depth, valid), depth, torch.nan))
+        constant_sum += float(depth_absrel(torch.full_like(depth, float(constant)), depth, valid).sum())
+        rel = rel.to(out.pose.dtype)
+        trans, yaw = pose_errors(out.pose, rel)
+        identity = pose_encoding(torch.zeros_like(rel))
+        trans_id, yaw_id = pose_errors(identity, rel)
         t_sum += float(trans[:, 1:].sum())
         y_sum += float(yaw[:, 1:].sum())
+        t_id_sum += float(trans_id[:, 1:].sum())
+        y_id_sum += float(yaw_id[:, 1:].sum())
         n_poses += trans[:, 1:].numel()
     if n_views == 0:
         raise UserError("no held-out batches to evaluate the geometry encoder on")
+    n_poses = max(1, n_poses)
     return {
         "depth_absrel": absrel_sum / n_views,
-        "pose_translation_error_m": t_sum / max(1, n_poses),
-        "pose_yaw_error_deg": y_sum / max(1, n_poses),
+        "depth_absrel_constant": constant_sum / n_views,
+        "pose_translation_error_m": t_sum / n_poses,
+        "pose_translation_error_identity_m": t_id_sum / n_poses,
+        "pose_yaw_error_deg": y_sum / n_poses,
+        "pose_yaw_error_identity_deg": y_id_sum / n_poses,
+        "views": float(n_views),
     }

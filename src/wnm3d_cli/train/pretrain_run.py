@@ -26,6 +26,7 @@ from .pretrain import evaluate_geometry, evaluate_vae, fit_latent_stats, train_g
 
 HOLDOUT_MOD = 10
 EVAL_BATCHES = 4
+GEOMETRY_EVAL_BATCHES, GEOMETRY_EVAL_BATCH = 8, 8  # 64 held-out histories: the pose error of 8 moves by ~20 deg
 
 
 def split_episodes(reader: DatasetReader) -> tuple[list[int], list[int]]:
@@ -131,8 +132,8 @@ def pretrain(module: str, recipe: Recipe, data: Path, out: Path, on_step=None, m
                 for i in range(EVAL_BATCHES)]
         metrics = evaluate_vae(model, held)
     else:
-        held = [geometry_batch(reader, held_ids, cfg.pretrain_frames, cfg.image_size, cfg.pretrain_batch, seed + 1, i)
-                for i in range(EVAL_BATCHES)]
+        held = (geometry_batch(reader, held_ids, cfg.pretrain_frames, cfg.image_size, GEOMETRY_EVAL_BATCH, seed + 1, i)
+                for i in range(GEOMETRY_EVAL_BATCHES))
         metrics = evaluate_geometry(model, held)
     metrics["heldout_episodes"] = len(held_ids)
     save(out / FINAL, steps, None, {"evaluation": metrics, "config": asdict(cfg)})
