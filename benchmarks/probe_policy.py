@@ -1,9 +1,10 @@
-"""Open-loop probe of a policy checkpoint on expert demonstrations: does it read its instruction?
+"""Open-loop probe of a policy checkpoint on expert demonstrations: does it read its instruction, and stop?
 
 Closed-loop SR says *that* a policy fails; this says *where*. For ``--episodes`` demonstrations of
-an A* dataset it plans at two states of each, the start (t = 0, where the expert usually turns in
-place toward its route, as the instruction's first clause says) and a random state along the
-route, and compares the first executed chunk (`eval.execute_actions`, summed) with the expert's:
+an A* dataset it plans at three states of each: the start (t = 0, where the expert usually turns in
+place toward its route, as the instruction's first clause says), a random state along the route,
+and the last frame. At the first two it compares the first executed chunk (`eval.execute_actions`,
+summed) with the expert's:
 
   yaw sign     share of states where the expert turns (|yaw| > 0.3 rad over the chunk) whose
                predicted turn has the same sign (0.5 is chance)
@@ -14,6 +15,11 @@ once with the recipe's guidance and once with ``flow.guide_actions`` flipped. In
 sensitivity: how far the t = 0 yaw moves when the instructions are permuted among the same views,
 against how far it moves for a new noise seed. A policy that ignores its instruction moves less
 under the permutation than under new noise.
+
+Stopping: at each demonstration's last frame the expert's whole future is zero motion, so the
+harness's STOP rule (`stop_cut`) should fire on the first chunk there. The probe prints how often
+it does and how far the chunk would still move; a policy that never stops there has an SR of 0
+whatever its route.
 
     .venv/bin/python benchmarks/probe_policy.py --policy runs/cpu/ckpt/3d/stage1 \
         --data runs/cpu/data/astar [--episodes 48] [--seed 0] [--json]
@@ -29,6 +35,7 @@ import numpy as np
 
 from wnm3d_cli.data.loader import history_indices
 from wnm3d_cli.data.reader import DatasetReader
+from wnm3d_cli.rollout.harness import stop_cut
 from wnm3d_cli.rollout.policy import PlanRequest, WnmPolicy, inspect_policy
 from wnm3d_cli.sim.geometry import local_increments
 
@@ -36,14 +43,15 @@ TURN_RAD = 0.3  # an expert chunk turning more than this counts as a turn
 
 
 def probe_states(reader: DatasetReader, history: int, chunk: int, episodes: int, seed: int):
-    """(requests, expert chunk sums [N, 3], kinds) for a start and a random later state per demonstration."""
+    """(requests, expert chunk sums [N, 3], kinds): the start, a random later state and the last frame of
+    each demonstration."""
     rng = np.random.default_rng(seed)
     requests, expert, kinds = [], [], []
     for ep in rng.choice(len(reader), min(episodes, len(reader)), replace=False):
         ep = int(ep)
         info, poses = reader.episode(ep), reader.poses(ep)
         n = info["num_frames"]
-        for kind, t in (("start", 0), ("route", int(rng.integers(1, max(n - chunk, 2))))):
+        for kind, t in (("start", 0), ("route", int(rng.integers(1, max(n - chunk, 2)))), ("end", n - 1)):
             frames = reader.rgb(ep, history_indices(t, history))
             requests.append(PlanRequest(frames, frames[-1], info["instruction"], seed * 100_003 + ep * 101 + t))
             expert.append(local_increments(poses, t, chunk).sum(0))
@@ -51,10 +59,18 @@ def probe_states(reader: DatasetReader, history: int, chunk: int, episodes: int,
     return requests, np.stack(expert), np.array(kinds)
 
 
-def chunk_sums(policy: WnmPolicy, requests) -> np.ndarray:
-    """The first executed chunk of each plan, summed (what the harness runs before replanning)."""
+def first_chunks(policy: WnmPolicy, requests) -> np.ndarray:
+    """The first executed chunk of each plan [N, chunk, 3]: what the harness runs before replanning."""
     chunk = policy.recipe.eval.execute_actions
-    return np.stack([p.actions[:chunk].sum(0) for p in policy.plan(requests)])
+    return np.stack([p.actions[:chunk] for p in policy.plan(requests)])
+
+
+def stopping(blocks: np.ndarray, policy: WnmPolicy) -> dict:
+    """How often the harness's STOP rule fires on these first chunks, and how far they move in XY."""
+    path = np.hypot(blocks[..., 0], blocks[..., 1]).sum(axis=1)
+    stops = [stop_cut(b, policy.recipe.eval)[1] is not None for b in blocks]
+    return {"states": int(len(blocks)), "stop_rate": float(np.mean(stops)),
+            "xy_path_median_m": float(np.median(path)), "xy_path_min_m": float(path.min())}
 
 
 def agreement(pred: np.ndarray, expert: np.ndarray) -> dict:
@@ -88,9 +104,13 @@ def main() -> None:
     preds = {}
     for guide in (own, not own):
         recipe = dataclasses.replace(base.recipe, flow=dataclasses.replace(base.recipe.flow, guide_actions=guide))
-        preds[guide] = chunk_sums(WnmPolicy(base.model, base.normalizer, recipe, base.device), requests)
-        report[f"guide_actions={str(guide).lower()}"] = {k: agreement(preds[guide][kinds == k], expert[kinds == k])
-                                                          for k in ("start", "route")}
+        policy = WnmPolicy(base.model, base.normalizer, recipe, base.device)
+        blocks = first_chunks(policy, requests)
+        preds[guide] = blocks.sum(axis=1)
+        report[f"guide_actions={str(guide).lower()}"] = {
+            **{k: agreement(preds[guide][kinds == k], expert[kinds == k]) for k in ("start", "route")},
+            "end": stopping(blocks[kinds == "end"], policy),
+        }
 
     # instruction sensitivity, under the checkpoint's own guidance
     starts = [r for r, k in zip(requests, kinds) if k == "start"]
@@ -100,8 +120,9 @@ def main() -> None:
     permuted = [dataclasses.replace(r, instruction=texts[(i + shift) % len(texts)]) for i, r in enumerate(starts)]
     renoised = [dataclasses.replace(r, seed=r.seed + 1) for r in starts]
     report["instruction_sensitivity"] = {
-        "yaw_shift_permuted_instructions": float(np.abs(chunk_sums(base, permuted)[:, 2] - start_yaw).mean()),
-        "yaw_shift_new_noise": float(np.abs(chunk_sums(base, renoised)[:, 2] - start_yaw).mean()),
+        "yaw_shift_permuted_instructions": float(np.abs(first_chunks(base, permuted).sum(1)[:, 2] - start_yaw)
+                                                 .mean()),
+        "yaw_shift_new_noise": float(np.abs(first_chunks(base, renoised).sum(1)[:, 2] - start_yaw).mean()),
         "expert_yaw_spread": float(np.abs(expert_yaw - expert_yaw.mean()).mean()),
     }
     if args.json:
@@ -111,6 +132,10 @@ def main() -> None:
     for key, rows in report.items():
         if key.startswith("guide_actions"):
             for kind, r in rows.items():
+                if kind == "end":
+                    print(f"  {key:20s} {kind:6s} STOP {r['stop_rate']:.2f} of {r['states']} last frames  first-chunk"
+                          f" XY path median {r['xy_path_median_m']:.2f} m (min {r['xy_path_min_m']:.2f})")
+                    continue
                 sign = "n/a" if r["yaw_sign"] is None else f"{r['yaw_sign']:.2f}"
                 print(f"  {key:20s} {kind:6s} yaw sign {sign} (of {r['turns']} turns)  yaw corr {r['yaw_corr']:+.2f}"
                       f"  fwd |err| {r['fwd_abs_err_m']:.2f} m")
