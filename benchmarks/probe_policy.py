@@ -1,4 +1,4 @@
-"""Open-loop probe of a policy checkpoint on expert demonstrations: does it read its instruction, and stop?
+"""Open-loop probe of a policy checkpoint on expert demonstrations: does it follow its instruction, and stop?
 
 Closed-loop SR says *that* a policy fails; this says *where*. For ``--episodes`` demonstrations of
 an A* dataset it plans at three states of each: the start (t = 0, where the expert usually turns in
@@ -18,8 +18,8 @@ under the permutation than under new noise.
 
 Stopping: at each demonstration's last frame the expert's whole future is zero motion, so the
 harness's STOP rule (`stop_cut`) should fire on the first chunk there. The probe prints how often
-it does and how far the chunk would still move; a policy that never stops there has an SR of 0
-whatever its route.
+it does and how far the chunk would still move. A policy that does not stop even on the expert's
+own final view is unlikely to stop near a goal it reached by itself.
 
     .venv/bin/python benchmarks/probe_policy.py --policy runs/cpu/ckpt/3d/stage1 \
         --data runs/cpu/data/astar [--episodes 48] [--seed 0] [--json]
@@ -119,10 +119,13 @@ def main() -> None:
     shift = max(1, len(starts) // 3)
     permuted = [dataclasses.replace(r, instruction=texts[(i + shift) % len(texts)]) for i, r in enumerate(starts)]
     renoised = [dataclasses.replace(r, seed=r.seed + 1) for r in starts]
+
+    def yaw_shift(changed) -> float:
+        return float(np.abs(first_chunks(base, changed).sum(axis=1)[:, 2] - start_yaw).mean())
+
     report["instruction_sensitivity"] = {
-        "yaw_shift_permuted_instructions": float(np.abs(first_chunks(base, permuted).sum(1)[:, 2] - start_yaw)
-                                                 .mean()),
-        "yaw_shift_new_noise": float(np.abs(first_chunks(base, renoised).sum(1)[:, 2] - start_yaw).mean()),
+        "yaw_shift_permuted_instructions": yaw_shift(permuted),
+        "yaw_shift_new_noise": yaw_shift(renoised),
         "expert_yaw_spread": float(np.abs(expert_yaw - expert_yaw.mean()).mean()),
     }
     if args.json:

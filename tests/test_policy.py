@@ -393,3 +393,24 @@ def test_missing_checkpoint_and_stale_out_are_refused_and_leave_results(evaluate
     assert proc.returncode == 2 and "another evaluation" in proc.stderr and "policy" in proc.stderr
     assert "Traceback" not in proc.stderr
     assert _files(out) == before
+
+
+def test_probe_policy_reports_turns_instruction_sensitivity_and_stopping(ckpts, tmp_path):
+    """benchmarks/probe_policy.py runs on a checkpoint and an A* dataset of its recipe (a random-init
+    model: the figures are meaningless, their presence and ranges are not)."""
+    a, _, _ = ckpts
+    data = tmp_path / "astar"
+    assert cli("collect-astar", "--tasks", 3, "--out", data, "--recipe", "smoke").returncode == 0
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "probe_policy.py"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, str(script), "--policy", str(a), "--data", str(data), "--episodes", "2",
+                           "--json"], capture_output=True, text=True, env=env)
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads(proc.stdout)
+    assert report["episodes"] == 2
+    for guide in ("guide_actions=true", "guide_actions=false"):
+        assert {k: report[guide][k]["states"] for k in ("start", "route", "end")} == {"start": 2, "route": 2, "end": 2}
+        end = report[guide]["end"]
+        assert 0.0 <= end["stop_rate"] <= 1.0 and 0.0 <= end["xy_path_min_m"] <= end["xy_path_median_m"]
+    assert set(report["instruction_sensitivity"]) == {"yaw_shift_permuted_instructions", "yaw_shift_new_noise",
+                                                      "expert_yaw_spread"}
