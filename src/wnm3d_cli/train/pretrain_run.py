@@ -26,7 +26,8 @@ from .pretrain import evaluate_geometry, evaluate_vae, fit_latent_stats, train_g
 
 HOLDOUT_MOD = 10
 EVAL_BATCHES = 4
-GEOMETRY_EVAL_BATCHES, GEOMETRY_EVAL_BATCH = 8, 8  # 64 held-out histories (8 read the cpu run's yaw error as 105 deg, 64 as 74)
+# 64 held-out histories for the geometry scores: 8 read the cpu run's yaw error as 105 deg, 64 as 74
+GEOMETRY_EVAL_BATCHES, GEOMETRY_EVAL_BATCH = 8, 8
 
 
 def split_episodes(reader: DatasetReader) -> tuple[list[int], list[int]]:
