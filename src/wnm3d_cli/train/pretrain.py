@@ -395,9 +395,10 @@ def evaluate_geometry(model: GeometryEncoder, batches: Iterable[dict]) -> dict[s
     the score of a predictor that learned nothing from the pixels.
 
     The baselines make the numbers readable: a pose head that outputs identity (no motion from
-    view 0) scores `pose_*_identity`, and one constant depth (the median of the first held-out
-    batch, an optimistic constant) scores `depth_absrel_constant`. An encoder at its baseline
-    carries no geometry into the adapter's tokens, whatever its training loss says.
+    view 0) scores `pose_*_identity`, and one constant depth scores `depth_absrel_constant`. The
+    constant is the held-out truth's own median, so it is optimistic; it comes from the first
+    batch so that memory stays bounded at the paper's 33 views of 512 x 512. An encoder at its
+    baseline carries no geometry into the adapter's tokens, whatever its training loss says.
     """
     model.eval()
     absrel_sum = constant_sum = t_sum = y_sum = t_id_sum = y_id_sum = 0.0
