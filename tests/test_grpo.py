@@ -242,7 +242,9 @@ def test_a_record_without_a_reward_field_is_refused():
         RewardRecord.from_chunk_row(row)
 
 
-def _ddp_worker(rank, world, init_file, root, recipe_file, out):
+def _ddp_worker(rank, world, init_file, root, recipe_file, out, sharding):
+    import dataclasses
+
     import torch.distributed as dist
 
     from wnm3d_cli.train.distributed import Distributed
@@ -250,18 +252,23 @@ def _ddp_worker(rank, world, init_file, root, recipe_file, out):
 
     dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=world)
     torch.set_num_threads(1)
-    settings = GrpoSettings(init=root / "init3d", data=root / "records", out=out, max_updates=2)
-    GrpoTrainer(load_recipe(recipe_file), settings, Distributed(rank, world)).run()
+    recipe = load_recipe(recipe_file)
+    recipe = dataclasses.replace(recipe, compute=dataclasses.replace(recipe.compute, sharding=sharding))
+    for updates in ((1, 2) if sharding == "fsdp" else (2,)):  # FSDP2: stop after one update and resume
+        settings = GrpoSettings(init=root / "init3d", data=root / "records", out=out, max_updates=updates)
+        GrpoTrainer(recipe, settings, Distributed(rank, world)).run()
     dist.destroy_process_group()
 
 
-def test_ddp_two_processes_match_one(setup, tmp_path):
-    """Conditions split across ranks with gradients averaged: the same updates as one process."""
+@pytest.mark.parametrize("sharding", ["replicate", "fsdp"])
+def test_two_processes_match_one(setup, tmp_path, sharding):
+    """Conditions split across ranks with gradients averaged (all-reduced replicas or FSDP2 shards,
+    the latter interrupted and resumed): the same updates as one process."""
     from wnm3d_cli.train.checkpoint import latest_checkpoint
 
     root, recipe_file = setup
     _grpo(root, recipe_file, tmp_path / "single", "--max-updates", 2)
-    torch.multiprocessing.spawn(_ddp_worker, args=(2, str(tmp_path / "pg"), root, recipe_file, tmp_path / "ddp"),
+    torch.multiprocessing.spawn(_ddp_worker, args=(2, str(tmp_path / "pg"), root, recipe_file, tmp_path / "ddp", sharding),
                                 nprocs=2)
     from safetensors.torch import load_file
 

@@ -1,4 +1,4 @@
-"""Stage I training: exact resumption, DDP equals one process, refusals of foreign inputs."""
+"""Stage I training: exact resumption, DDP and FSDP2 equal one process, bf16 autocast, refusals of foreign inputs."""
 
 import json
 import subprocess
@@ -59,24 +59,35 @@ def test_resumed_run_equals_uninterrupted(setup, tmp_path):
     assert len(stats["q01"]) == 3 and stats["scale"] == 4.0
 
 
-def _ddp_worker(rank, world, init_file, root, out, recipe):
+def _ddp_worker(rank, world, init_file, root, out, recipe, interrupt_at):
     import torch.distributed as dist
 
     from wnm3d_cli.train.distributed import Distributed
 
     dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=world)
     torch.set_num_threads(1)
+    if interrupt_at is not None:  # stop, then resume from the checkpoint the ranks wrote together
+        SftTrainer(recipe, settings(root, out, max_steps=interrupt_at), Distributed(rank, world)).run()
     SftTrainer(recipe, settings(root, out), Distributed(rank, world)).run()
     dist.destroy_process_group()
 
 
-def test_ddp_two_processes_match_one(setup, tmp_path):
+@pytest.mark.parametrize("sharding", ["replicate", "fsdp"])
+def test_two_processes_match_one(setup, tmp_path, sharding):
+    """Gradients averaged over 2 gloo ranks (all-reduced replicas, or FSDP2 shards) give one process's run.
+
+    The FSDP2 run is also interrupted and resumed: its checkpoints hold full tensors gathered
+    from the shards, and restoring them re-shards the weights and the AdamW state."""
     root, recipe = setup
     single = SftTrainer(recipe, settings(root, tmp_path / "single")).run()
-    torch.multiprocessing.spawn(_ddp_worker, args=(2, str(tmp_path / "pg"), root, tmp_path / "ddp", recipe), nprocs=2)
+    multi = replace(recipe, compute=replace(recipe.compute, sharding=sharding))
+    interrupt_at = 2 if sharding == "fsdp" else None
+    torch.multiprocessing.spawn(_ddp_worker, args=(2, str(tmp_path / "pg"), root, tmp_path / "ddp", multi, interrupt_at),
+                                nprocs=2)
     from wnm3d_cli.models.world_model import build_model
 
     a, b = open_checkpoint(single).state_dict(), open_checkpoint(tmp_path / "ddp").state_dict()
+    assert {k: v.shape for k, v in a.items()} == {k: v.shape for k, v in b.items()}
     init = build_model(recipe, seed=recipe.sft.seed).state_dict()
     # Per-process batches round differently (~1e-7), and Adam turns noise-level gradients of some
     # weights into full steps, so compare whole updates: the runs must differ by far less than
@@ -86,6 +97,42 @@ def test_ddp_two_processes_match_one(setup, tmp_path):
     apart = torch.cat([(a[k] - b[k]).flatten() for k in a]).norm()
     assert moved > 0 and apart < 0.01 * moved, (float(apart), float(moved))
     assert losses(tmp_path / "ddp") == pytest.approx(losses(tmp_path / "single"), rel=1e-4)
+
+
+def test_placement_resolves_precision_and_sharding():
+    from wnm3d_cli.recipe import ComputeConfig
+    from wnm3d_cli.train.distributed import Distributed
+    from wnm3d_cli.train.parallel import Placement
+
+    one, two = Distributed.single(), Distributed(1, 2)
+    auto = Placement.resolve(ComputeConfig(), one, "cpu")
+    assert (auto.precision, auto.sharded, str(auto.device)) == ("fp32", False, "cpu")
+    assert Placement.resolve(ComputeConfig(), one, "cuda:0").precision == "bf16"  # the paper's autocast
+    assert Placement.resolve(ComputeConfig(precision="bf16"), one, "cpu").precision == "bf16"
+    assert Placement.resolve(ComputeConfig(precision="fp32"), one, "cuda:0").precision == "fp32"
+    assert not Placement.resolve(ComputeConfig(sharding="fsdp"), one, "cpu").sharded  # nothing to shard across
+    assert Placement.resolve(ComputeConfig(sharding="fsdp"), two, "cpu").sharded
+    assert load_recipe("paper").compute.sharding == "fsdp" and load_recipe("cpu").compute == ComputeConfig()
+
+
+def test_bf16_autocast_runs_the_dit_in_bf16_and_keeps_the_loss_fp32(setup, tmp_path):
+    root, recipe = setup
+    bf16 = replace(recipe, compute=replace(recipe.compute, precision="bf16"))
+    seen = []
+    trainer = SftTrainer(bf16, settings(root, tmp_path / "bf16", max_steps=1))
+    build = trainer.build
+
+    def build_and_watch():
+        build()
+        trainer.model.dit.blocks[0].ffn[0].register_forward_hook(lambda mod, args, out: seen.append(out.dtype))
+    trainer.build = build_and_watch
+    trainer.run()
+    SftTrainer(recipe, settings(root, tmp_path / "fp32", max_steps=1)).run()
+    assert seen and set(seen) == {torch.bfloat16}
+    (bf16_loss,), (fp32_loss,) = losses(tmp_path / "bf16"), losses(tmp_path / "fp32")
+    assert bf16_loss != fp32_loss and bf16_loss == pytest.approx(fp32_loss, rel=0.05)
+    state = open_checkpoint(tmp_path / "bf16" / "step-000001").state_dict()
+    assert all(v.dtype == torch.float32 for k, v in state.items() if k.startswith("dit."))  # fp32 master weights
 
 
 def test_foreign_inputs_are_refused(setup, tmp_path):

@@ -210,6 +210,21 @@ class SftConfig:
 
 
 @dataclass(frozen=True)
+class ComputeConfig:
+    """How `sft` and `grpo` use their hardware; the weights depend on it only through rounding.
+
+    The paper trains in bf16 on many GPUs (Appendix A.4). ``auto`` precision is bf16 autocast on
+    CUDA and fp32 elsewhere; ``bf16`` forces autocast on CPU too. Across torchrun ranks, ``replicate``
+    keeps a full copy per rank and averages gradients (DDP's arithmetic); ``fsdp`` shards the
+    trainable modules with FSDP2, per DiT block, so a 5B backbone's weights, gradients and AdamW
+    state are split across the ranks.
+    """
+
+    precision: Literal["auto", "fp32", "bf16"] = "auto"
+    sharding: Literal["replicate", "fsdp"] = "replicate"
+
+
+@dataclass(frozen=True)
 class GrpoConfig:
     """Stage III Counterfactual DanceGRPO (paper Appendix A.5)."""
 
@@ -363,6 +378,7 @@ class Recipe:
     flow: FlowConfig = field(default_factory=FlowConfig)
     sft: SftConfig = field(default_factory=SftConfig)
     grpo: GrpoConfig = field(default_factory=GrpoConfig)
+    compute: ComputeConfig = field(default_factory=ComputeConfig)
     rewards: RewardConfig = field(default_factory=RewardConfig)
 
     def to_dict(self) -> dict[str, Any]:

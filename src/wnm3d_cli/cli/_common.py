@@ -24,6 +24,24 @@ def distributed_selection(shard_index: int | None, num_shards: int | None) -> tu
         raise UserError("RANK and WORLD_SIZE must be integers") from None
 
 
+def training_processes():
+    """This training process's place among torchrun's (one process when WORLD_SIZE is unset).
+
+    On CUDA it also lets float32 matmuls and convolutions use TF32 (paper Appendix A.4)."""
+    import torch
+
+    from ..train.distributed import Distributed
+
+    if torch.cuda.is_available():
+        torch.backends.cuda.matmul.allow_tf32 = True
+        torch.backends.cudnn.allow_tf32 = True
+    try:
+        world = int(os.environ.get("WORLD_SIZE", "1"))
+    except ValueError:
+        raise UserError("WORLD_SIZE must be an integer") from None
+    return Distributed.from_torchrun() if world > 1 else Distributed.single()
+
+
 def progress() -> Progress:
     return Progress(
         TextColumn("[bold]{task.description}"),

@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Optional
 
 import typer
 
 from ..recipe import load_recipe
-from ._common import console, progress
+from ._common import console, progress, training_processes
 
 
 def grpo(
@@ -24,7 +23,6 @@ def grpo(
 ) -> None:
     """Optimise L_III = L_v + lambda_act (L_nav + lambda_stop L_stop) on counterfactual SDE branches."""
     from ..errors import UserError
-    from ..train.distributed import Distributed
     from ..train.grpo import GrpoSettings, GrpoTrainer
     from ..train.checkpoint import open_checkpoint
 
@@ -37,7 +35,7 @@ def grpo(
     if variant is None:
         variant = open_checkpoint(init).variant
     r = load_recipe(recipe, variant)
-    dist = Distributed.from_torchrun() if int(os.environ.get("WORLD_SIZE", "1")) > 1 else Distributed.single()
+    dist = training_processes()
     trainer = GrpoTrainer(r, GrpoSettings(init=init, data=data, out=out, flow_ridge=flow_ridge,
                                           max_updates=max_updates), dist)
     with progress() as bar:

@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import List, Optional
 
 import typer
 
 from ..recipe import load_recipe
-from ._common import console, progress
+from ._common import console, progress, training_processes
 
 
 def sft(
@@ -24,10 +23,7 @@ def sft(
     max_steps: Optional[int] = typer.Option(None, "--max-steps", help="Stop after this many steps (resume later)."),
 ) -> None:
     """Optimise L_WA (AdamW, cosine schedule with warm-up, clipping); resumes from the newest checkpoint."""
-    import torch
-
     from ..errors import UserError
-    from ..train.distributed import Distributed
     from ..train.sft import SftSettings, SftTrainer
 
     if init is not None and not init.exists():
@@ -35,10 +31,7 @@ def sft(
     if epochs is not None and epochs < 1:
         raise UserError(f"--epochs must be at least 1, got {epochs}")
     r = load_recipe(recipe, variant)
-    if torch.cuda.is_available():
-        torch.backends.cuda.matmul.allow_tf32 = True
-        torch.backends.cudnn.allow_tf32 = True
-    dist = Distributed.from_torchrun() if int(os.environ.get("WORLD_SIZE", "1")) > 1 else Distributed.single()
+    dist = training_processes()
     trainer = SftTrainer(r, SftSettings(data=list(data), out=out, init=init, vae=vae, geometry=geometry,
                                         epochs=epochs, max_steps=max_steps), dist)
     with progress() as bar:

@@ -125,8 +125,11 @@ def make_flow_batch(video_data: Tensor, action_data: Tensor, indices: Tensor, *,
     """Noise a clean batch on the per-block schedule (independent visual and action noise).
 
     ``indices`` is ``[B, 1 + blocks]`` from :func:`~wnm3d_cli.flow.schedule.sample_block_indices`;
-    visual block b and action block b read the same column, so they share sigma_b exactly.
+    visual block b and action block b read the same column, so they share sigma_b exactly. The noise
+    is drawn on the generator's device (a CPU generator's seed gives the same noise whatever device
+    the batch is on) and moved to the batch's.
     """
+    indices = indices.to(video_data.device)
     blocks = indices.shape[1] - 1
     fpb = _frames_per_block(video_data.shape[2], blocks, block0_frames)
     if action_data.shape[1] != blocks * actions_per_block:
@@ -135,8 +138,9 @@ def make_flow_batch(video_data: Tensor, action_data: Tensor, indices: Tensor, *,
         weights = timestep_weights(shift, T)
     sigma_blocks = train_sigma(indices, shift, T, dtype=video_data.dtype)
     weight_blocks = weights.to(indices.device)[indices].to(video_data.dtype)
-    eps_v = torch.randn(video_data.shape, generator=generator, dtype=video_data.dtype, device=video_data.device)
-    eps_a = torch.randn(action_data.shape, generator=generator, dtype=action_data.dtype, device=action_data.device)
+    noise_device = generator.device if generator is not None else video_data.device
+    eps_v = torch.randn(video_data.shape, generator=generator, dtype=video_data.dtype, device=noise_device).to(video_data.device)
+    eps_a = torch.randn(action_data.shape, generator=generator, dtype=action_data.dtype, device=noise_device).to(action_data.device)
     sv = video_frame_values(sigma_blocks, fpb, block0_frames)[:, None, :, None, None]
     sa = action_token_values(sigma_blocks, actions_per_block)[:, :, None].to(action_data.dtype)
     return FlowBatch(video_noisy=add_noise(video_data, eps_v, sv), action_noisy=add_noise(action_data, eps_a, sa),

@@ -206,7 +206,10 @@ class RMSNorm(nn.Module):
         self.weight = nn.Parameter(torch.ones(dim))
 
     def forward(self, x: Tensor) -> Tensor:
-        return F.rms_norm(x, (x.shape[-1],), self.weight, self.eps)
+        # at least float32 (bf16 streams under autocast are normalised in float32, as Wan does), then
+        # back to the stream's precision
+        wide = x.to(torch.promote_types(x.dtype, torch.float32))
+        return F.rms_norm(wide, (x.shape[-1],), self.weight, self.eps).to(x.dtype)
 
 
 class _Attention(nn.Module):
@@ -286,15 +289,18 @@ class WanBlock(nn.Module):
         return F.layer_norm(x, (self.dim,), eps=self.eps)
 
     def forward(self, x: Tensor, time_groups: Tensor, group_index: Tensor, rope: Tensor,
-                plan: AttentionPlan, context_kv: tuple[Tensor, Tensor], context_mask: Tensor,
+                plan: AttentionPlan, context: Tensor | tuple[Tensor, Tensor], context_mask: Tensor,
                 prefix_kv: tuple[Tensor, Tensor] | None = None, dense: bool = False
-                ) -> tuple[Tensor, tuple[Tensor, Tensor]]:
-        """One block over ``x`` [B, S, dim]; returns the new stream and the prefix keys/values.
+                ) -> tuple[Tensor, tuple[Tensor, Tensor], tuple[Tensor, Tensor]]:
+        """One block over ``x`` [B, S, dim]; returns the new stream, the prefix and the context keys/values.
 
         ``time_groups`` [B, G, 6, dim] holds the time projection of each distinct flow time and
-        ``group_index`` [S] picks each token's group. ``prefix_kv`` supplies cached prefix keys
-        and values when the stream holds only noisy tokens.
+        ``group_index`` [S] picks each token's group. ``context`` is the embedded context, projected
+        here (inside the call, so that an FSDP-sharded block has its weights gathered), or its
+        cached keys/values. ``prefix_kv`` supplies cached prefix keys and values when the stream
+        holds only noisy tokens.
         """
+        context_kv = self.cross_attn.project_context(context) if isinstance(context, Tensor) else context
         # (1 + scale) is folded in on the small per-group tensor before it is spread over tokens.
         mod = self.modulation.unsqueeze(0) + time_groups + _ONE_PLUS_SCALE.to(time_groups)  # [B, G, 6, dim]
         shift_a, scale_a, gate_a, shift_f, scale_f, gate_f = mod.index_select(1, group_index).unbind(2)
@@ -325,7 +331,7 @@ class WanBlock(nn.Module):
 
         y = self.ffn(torch.addcmul(shift_f, self._norm(x), scale_f))
         x = torch.addcmul(x, y, gate_f)
-        return x, own_prefix
+        return x, own_prefix, context_kv
 
 
 class Head(nn.Module):
@@ -574,7 +580,7 @@ class WorldActionDiT(nn.Module):
         plan = static["full"]
         rope = static["freqs"]
         for block in self.blocks:
-            x, _ = block(x, proj, static["groups"], rope, plan, block.cross_attn.project_context(ctx), ctx_mask, dense=dense)
+            x, _, _ = block(x, proj, static["groups"], rope, plan, ctx, ctx_mask, dense=dense)
         n = layout.n_prefix
         return self._outputs(x[:, n:], emb, static["groups"][n:], layout, grid)
 
@@ -594,8 +600,7 @@ class WorldActionDiT(nn.Module):
         groups = torch.zeros(n, dtype=torch.long, device=prefix.device)
         x, prefix_kv, context_kv = prefix, [], []
         for block in self.blocks:
-            kv = block.cross_attn.project_context(ctx)
-            x, pkv = block(x, proj, groups, rope, plan, kv, ctx_mask)
+            x, pkv, kv = block(x, proj, groups, rope, plan, ctx, ctx_mask)
             prefix_kv.append(pkv)
             context_kv.append(kv)
         return DitCache(prefix_kv, context_kv, ctx_mask)
@@ -611,7 +616,7 @@ class WorldActionDiT(nn.Module):
         groups = static["groups"][n:]
         rope = static["freqs"][n:]
         for block, pkv, ckv in zip(self.blocks, cache.prefix_kv, cache.context_kv):
-            x, _ = block(x, proj, groups, rope, static["noisy"], ckv, cache.context_mask, prefix_kv=pkv)
+            x, _, _ = block(x, proj, groups, rope, static["noisy"], ckv, cache.context_mask, prefix_kv=pkv)
         return self._outputs(x, emb, groups, layout, grid)
 
 

@@ -15,7 +15,7 @@ import json
 import re
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import torch
 from safetensors.torch import load_file, save_file
@@ -144,19 +144,16 @@ def open_run(out: Path, expected: dict[str, Any]) -> tuple[bool, Checkpoint | No
     return False, latest
 
 
-def resume_run(out: Path, expected: dict[str, Any], model: torch.nn.Module, stateful: dict[str, Any]) -> int:
-    """Load the newest complete checkpoint of this run into ``model`` and ``stateful`` (optimiser,
-    scheduler: saved under the same names in ``optimizer.pt``); returns the step to continue from,
-    0 for a fresh run, -1 for a finished one (see :func:`open_run`)."""
+def resume_run(out: Path, expected: dict[str, Any], restore: Callable[[Checkpoint], None]) -> int:
+    """Hand the newest complete checkpoint of this run to ``restore`` (which loads the model,
+    optimiser and scheduler from it); returns the step to continue from, 0 for a fresh run, -1
+    for a finished one (see :func:`open_run`)."""
     finished, latest = open_run(out, expected)
     if finished:
         return -1
     if latest is None:
         return 0
-    model.load_state_dict(latest.state_dict())
-    saved = latest.training_state()["optimizer"]
-    for name, obj in stateful.items():
-        obj.load_state_dict(saved[name])
+    restore(latest)
     return latest.step
 
 

@@ -17,6 +17,7 @@ import torch.distributed as dist
 class Distributed:
     rank: int
     world_size: int
+    local_rank: int = 0  # this process's GPU on its node
 
     @classmethod
     def single(cls) -> "Distributed":
@@ -24,10 +25,19 @@ class Distributed:
 
     @classmethod
     def from_torchrun(cls) -> "Distributed":
-        """Join the process group torchrun describes (gloo on CPU, nccl on CUDA)."""
+        """Join the process group torchrun describes (gloo on CPU, nccl on CUDA, one GPU per rank)."""
         if not dist.is_initialized():
+            if torch.cuda.is_available():
+                torch.cuda.set_device(dist.get_node_local_rank(fallback_rank=0))
             dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
-        return cls(dist.get_rank(), dist.get_world_size())
+        return cls(dist.get_rank(), dist.get_world_size(), dist.get_node_local_rank(fallback_rank=0))
+
+    @property
+    def device(self) -> torch.device:
+        """The device this rank trains on: its own GPU when there are GPUs, else the CPU."""
+        if torch.cuda.is_available():
+            return torch.device("cuda", self.local_rank % torch.cuda.device_count())
+        return torch.device("cpu")
 
     @property
     def is_main(self) -> bool:

@@ -54,6 +54,7 @@ from .checkpoint import FINAL, check_compatible, open_checkpoint, prune, resume_
 from .distributed import Distributed
 from .grpo_objective import StratumRatios, group_advantages, group_spread, ratio_stats, stage3_loss
 from .objective import frame_to_image, frames_to_video
+from .parallel import Placement
 from .sft import TrainingDiverged, truncate_log
 
 STREAMS = ("visual", "nav", "stop")
@@ -133,6 +134,7 @@ class GrpoTrainer:
     def __init__(self, recipe: Recipe, settings: GrpoSettings, dist: Distributed | None = None):
         self.recipe, self.s = recipe, settings
         self.dist = dist or Distributed.single()
+        self.placement = Placement.resolve(recipe.compute, self.dist)
         g = recipe.grpo
         self.init = open_checkpoint(settings.init)
         if self.init.config.get("module"):
@@ -168,16 +170,23 @@ class GrpoTrainer:
         g = self.recipe.grpo
         self.model = build_model(self.recipe, seed=g.seed)
         self.model.load_state_dict(self.init.state_dict())
-        self.model.train()
+        self.model = self.placement.place(self.model.train())
         self.params = self.model.trainable_parameters()
         self.optimizer = torch.optim.AdamW(self.params, lr=g.lr, betas=g.betas, eps=g.eps,
                                            weight_decay=g.weight_decay)
 
+    def _restore(self, ckpt) -> None:
+        self.placement.load_model_state(self.model, ckpt.state_dict())
+        self.placement.load_optimizer_state(self.model, self.optimizer, ckpt.training_state()["optimizer"]["optimizer"])
+
     def _save(self, path: Path, update: int) -> None:
-        save_checkpoint(path, model_state=self.model.state_dict(), recipe=self.recipe,
-                        action_stats=self.normalizer.to_dict(), step=update, config=self.run_config,
-                        optimizer_state={"optimizer": self.optimizer.state_dict()},
-                        training_state={"step": update})
+        """Every rank gathers (a collective when sharded); the main rank writes."""
+        model_state = self.placement.model_state(self.model)
+        optimizer_state = self.placement.optimizer_state(self.model, self.optimizer)
+        if self.dist.is_main:
+            save_checkpoint(path, model_state=model_state, recipe=self.recipe,
+                            action_stats=self.normalizer.to_dict(), step=update, config=self.run_config,
+                            optimizer_state={"optimizer": optimizer_state}, training_state={"step": update})
 
     # ---- one update -------------------------------------------------------------------------
 
@@ -206,7 +215,8 @@ class GrpoTrainer:
             shared = [draw() for _ in range(steps)]
             branch = [[draw() for _ in range(h)] for _ in range(strata)]
             per.append((init, shared, branch))
-        stack = lambda pairs: (torch.stack([p[0] for p in pairs]), torch.stack([p[1] for p in pairs]))  # noqa: E731
+        device = self.placement.device  # drawn on the CPU: the same noise on any device
+        stack = lambda pairs: (torch.stack([p[0] for p in pairs]).to(device), torch.stack([p[1] for p in pairs]).to(device))  # noqa: E731
         init = stack([p[0] for p in per])
         shared = [stack([p[1][i] for p in per]) for i in range(steps)]
         branch = [stack([p[2][k][b] for b in range(h) for p in per]) for k in range(strata)]  # row b * N + n
@@ -228,8 +238,9 @@ class GrpoTrainer:
         model, n = self.model, len(conds)
         padded = list(conds) + [conds[0]] * max(0, MIN_ROWS - n)
         with torch.no_grad():
-            history = torch.from_numpy(np.stack([c.history for c in padded]))
-            image = frame_to_image(torch.from_numpy(np.stack([c.current for c in padded])))
+            device = self.placement.device
+            history = torch.from_numpy(np.stack([c.history for c in padded])).to(device)
+            image = frame_to_image(torch.from_numpy(np.stack([c.current for c in padded])).to(device))
             tokens, mask = model.tokenize([c.instruction for c in padded])
             features = model.prefix_features(frames_to_video(history))
             features = [f[:n] for f in features] if isinstance(features, (list, tuple)) else features[:n]
@@ -286,20 +297,24 @@ class GrpoTrainer:
         ids = self.conditions_of(update)[dist.rank :: dist.world_size]
         conds = [self.records.condition(j) for j in ids]
         taus = self.taus_of(update)
-        x = self._inputs(conds)
-        with torch.no_grad():
+        autocast = self.placement.autocast
+        with torch.no_grad(), autocast():
+            x = self._inputs(conds)
             prefix, context = self._condition(x)
             trajectories = self._sample(update, ids, prefix, context, x.block0, taus)
             old = [self._replay(prefix, context, t.transitions[0]) for t in trajectories]
-        scores = [self._score(conds, t) for t in trajectories]
+        with autocast():
+            scores = [self._score(conds, t) for t in trajectories]
         # rows h * N + n, as the sampler lays them out
-        rows = lambda a: torch.from_numpy(np.ascontiguousarray(np.swapaxes(a, 0, 1).reshape(-1, *a.shape[2:]))).float()  # noqa: E731
+        device = self.placement.device
+        rows = lambda a: torch.from_numpy(np.ascontiguousarray(np.swapaxes(a, 0, 1).reshape(-1, *a.shape[2:]))).float().to(device)  # noqa: E731
         advantages = [{"visual": rows(group_advantages(s["visual"], eps=g.adv_eps)),
                        "nav": rows(group_advantages(s["nav"], s["nav_valid"], eps=g.adv_eps)),
                        "stop": rows(group_advantages(s["stop"], eps=g.adv_eps))} for s in scores]
         logs: dict[str, list[float]] = {}
         for k, t in enumerate(trajectories):
-            new_v, new_a = self._replay(*self._condition(x), t.transitions[0])
+            with autocast():
+                new_v, new_a = self._replay(*self._condition(x), t.transitions[0])
             ratios = StratumRatios(torch.exp(new_v - old[k][0]), torch.exp(new_a - old[k][1]))
             loss, terms = stage3_loss(ratios, advantages[k]["visual"], advantages[k]["nav"], advantages[k]["stop"], g)
             if not torch.isfinite(loss):
@@ -307,7 +322,7 @@ class GrpoTrainer:
                                        f"checkpoint in {self.s.out} is intact")
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
-            dist.sync_gradients(self.params)
+            self.placement.sync_gradients(self.params)
             grad_norm = torch.nn.utils.clip_grad_norm_(self.params, g.grad_clip)
             self.optimizer.step()
             for key, value in {"loss": float(loss.detach()), **terms, **ratio_stats(ratios, g),
@@ -342,8 +357,7 @@ class GrpoTrainer:
 
     def run(self, on_update: Callable[[dict], None] = lambda rec: None) -> Path:
         self.build()
-        start = resume_run(self.s.out, {"recipe_hash": self.recipe.hash, **self.run_config}, self.model,
-                           {"optimizer": self.optimizer})
+        start = resume_run(self.s.out, {"recipe_hash": self.recipe.hash, **self.run_config}, self._restore)
         out = self.s.out
         if start < 0:
             return out / FINAL
@@ -359,12 +373,13 @@ class GrpoTrainer:
             if self.dist.is_main:
                 with open(log, "a") as fh:
                     fh.write(json.dumps(record, sort_keys=True) + "\n")
-                if (u + 1) % every == 0 and u + 1 < total:
-                    self._save(step_path(out, u + 1), u + 1)
+            if (u + 1) % every == 0 and u + 1 < total:
+                self._save(step_path(out, u + 1), u + 1)
+                if self.dist.is_main:
                     prune(out, self.s.keep_checkpoints)
             self.dist.barrier()
             on_update(record)
-        if stop == total and self.dist.is_main:
+        if stop == total:
             self._save(out / FINAL, total)
         self.dist.barrier()
         return out / FINAL

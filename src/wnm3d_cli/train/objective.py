@@ -43,7 +43,7 @@ class Conditioning:
 def encode_batch(model: WorldActionModel, batch: dict) -> Conditioning:
     """Frozen encodings (VAE latents of [I_t, future]) and the differentiable prefix and context."""
     video = frames_to_video(torch.cat([batch["current"][:, None], batch["future"]], dim=1))
-    latents = model.encode_video(video)
+    latents = model.encode_video(video).float()  # flow targets stay fp32 under bf16 autocast
     prefix = model.encode_prefix(frames_to_video(batch["history"]))
     tokens, mask = model.tokenize(list(batch["instruction"]))
     context = model.encode_context(frame_to_image(batch["current"]), tokens, mask)
@@ -69,6 +69,6 @@ def world_action_objective(model: WorldActionModel, batch: dict, *, seed: int, s
     context = cond.context.without_instruction(torch.cat(drops)) if flow.cond_dropout > 0 else cond.context
     v_video, v_action = model.velocity(cond.prefix, context, cat("video_noisy"), cat("action_noisy"), cat("sigma_blocks"))
     w = cat("weight_blocks")
-    loss, terms = world_action_loss(v_video, cat("video_target"), w, v_action, cat("action_target"), w[:, 1:],
+    loss, terms = world_action_loss(v_video.float(), cat("video_target"), w, v_action.float(), cat("action_target"), w[:, 1:],
                                     batch["action_mask"][0], lambda_a=flow.action_loss_weight)
     return loss, {"visual_loss": float(terms["visual"]), "action_loss": float(terms["action"])}

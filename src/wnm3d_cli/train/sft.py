@@ -27,6 +27,7 @@ from ..models.world_model import WorldActionModel, build_model
 from .checkpoint import FINAL, check_compatible, open_checkpoint, prune, resume_run, save_checkpoint, step_path
 from .distributed import Distributed
 from .objective import world_action_objective
+from .parallel import Placement
 
 
 class TrainingDiverged(UserError):
@@ -82,6 +83,7 @@ class SftTrainer:
     def __init__(self, recipe: Recipe, settings: SftSettings, dist: Distributed | None = None):
         self.recipe, self.s = recipe, settings
         self.dist = dist or Distributed.single()
+        self.placement = Placement.resolve(recipe.compute, self.dist)
         m, sft = recipe.model, recipe.sft
         if not settings.data:
             raise UserError("sft needs at least one --data folder")
@@ -132,7 +134,7 @@ class SftTrainer:
             self.model.load_state_dict(self.init.state_dict())
         else:
             self._load_frozen()
-        self.model.train()
+        self.model = self.placement.place(self.model.train())
         sft = recipe.sft
         self.optimizer = torch.optim.AdamW(self.model.trainable_parameters(), lr=sft.lr, betas=sft.betas,
                                            eps=sft.eps, weight_decay=sft.weight_decay)
@@ -152,18 +154,26 @@ class SftTrainer:
 
     # ---- the loop ---------------------------------------------------------------------------
 
-    def _stateful(self) -> dict:
-        return {"optimizer": self.optimizer, "scheduler": self.scheduler}
+    def _restore(self, ckpt) -> None:
+        self.placement.load_model_state(self.model, ckpt.state_dict())
+        saved = ckpt.training_state()["optimizer"]
+        self.placement.load_optimizer_state(self.model, self.optimizer, saved["optimizer"])
+        self.scheduler.load_state_dict(saved["scheduler"])
 
     def _save(self, path: Path, step: int) -> None:
+        """Every rank gathers (a collective when sharded); the main rank writes."""
+        model_state = self.placement.model_state(self.model)
+        optimizer_state = self.placement.optimizer_state(self.model, self.optimizer)
+        if not self.dist.is_main:
+            return
         save_checkpoint(
             path,
-            model_state=self.model.state_dict(),
+            model_state=model_state,
             recipe=self.recipe,
             action_stats=self.normalizer.to_dict(),
             step=step,
             config=self.run_config,
-            optimizer_state={k: v.state_dict() for k, v in self._stateful().items()},
+            optimizer_state={"optimizer": optimizer_state, "scheduler": self.scheduler.state_dict()},
             training_state={"step": step, "epoch": step // self.steps_per_epoch},
         )
 
@@ -178,8 +188,7 @@ class SftTrainer:
 
     def run(self, on_step: Callable[[dict], None] = lambda rec: None) -> Path:
         self.build()
-        start = resume_run(self.s.out, {"recipe_hash": self.recipe.hash, **self.run_config}, self.model,
-                           self._stateful())
+        start = resume_run(self.s.out, {"recipe_hash": self.recipe.hash, **self.run_config}, self._restore)
         out = self.s.out
         if start < 0:
             return out / FINAL
@@ -193,13 +202,15 @@ class SftTrainer:
         for step in range(start, stop):
             tic = time.perf_counter()
             batch, ids = self._batch(step)
-            loss, terms = world_action_objective(self.model, batch, seed=self.recipe.sft.seed, step=step, sample_ids=ids)
+            with self.placement.autocast():
+                loss, terms = world_action_objective(self.model, self.placement.to_device(batch),
+                                                     seed=self.recipe.sft.seed, step=step, sample_ids=ids)
             if not torch.isfinite(loss):
                 raise TrainingDiverged(f"non-finite loss {float(loss)} at step {step}; the last good checkpoint "
                                        f"in {out} is intact")
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
-            self.dist.sync_gradients(params)
+            self.placement.sync_gradients(params)
             grad_norm = torch.nn.utils.clip_grad_norm_(params, self.recipe.sft.grad_clip)
             lr = self.scheduler.get_last_lr()[0]
             self.optimizer.step()
@@ -210,12 +221,13 @@ class SftTrainer:
             if self.dist.is_main:
                 with open(log, "a") as fh:
                     fh.write(json.dumps(record, sort_keys=True) + "\n")
-                if (step + 1) % every == 0 and step + 1 < self.total_steps:
-                    self._save(step_path(out, step + 1), step + 1)
+            if (step + 1) % every == 0 and step + 1 < self.total_steps:
+                self._save(step_path(out, step + 1), step + 1)
+                if self.dist.is_main:
                     prune(out, self.s.keep_checkpoints)
             self.dist.barrier()
             on_step(record)
-        if stop == self.total_steps and self.dist.is_main:
+        if stop == self.total_steps:
             self._save(out / FINAL, self.total_steps)
         self.dist.barrier()
         return out / FINAL

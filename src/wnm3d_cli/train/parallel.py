@@ -1,0 +1,122 @@
+"""Where a training run computes: its device, its autocast precision, and how ranks share the model.
+
+`sft` and `grpo` call the same five operations whatever the recipe's ``[compute]`` says: place the
+model, run the forward pass under :meth:`Placement.autocast`, average gradients, and gather or
+restore full state dicts for checkpoints. Checkpoints always hold full, unsharded tensors keyed by
+parameter name (``torch.distributed.checkpoint``'s state-dict API), so a run sharded with FSDP2
+writes the same ``model.safetensors`` layout as a one-process run, and the policy, `evaluate` and
+`--init` read it without knowing how it was trained.
+
+FSDP2 units: every DiT block, then the DiT's remaining weights (with its ``prepare`` and
+``forward_cached`` methods hooked like ``forward``), the 3-D adapter or 2-D prefix, and the embedded
+context encoder. The frozen VAE and geometry encoder stay whole on every rank: they hold no
+optimiser state and take no gradient.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from ..errors import UserError
+from ..recipe import ComputeConfig
+from .distributed import Distributed
+
+DIT_FORWARD_METHODS = ("prepare", "forward_cached")
+
+
+@dataclass(frozen=True)
+class Placement:
+    dist: Distributed
+    device: torch.device
+    precision: str  # "fp32" or "bf16", resolved from the recipe's "auto"
+    sharding: str  # "replicate" or "fsdp"
+
+    @classmethod
+    def resolve(cls, compute: ComputeConfig, dist: Distributed, device: torch.device | str | None = None) -> "Placement":
+        device = torch.device(device) if device is not None else dist.device
+        precision = compute.precision
+        if precision == "auto":
+            precision = "bf16" if device.type == "cuda" else "fp32"
+        return cls(dist, device, precision, compute.sharding)
+
+    @property
+    def sharded(self) -> bool:
+        """FSDP2 is on: ``fsdp`` with more than one rank (a lone process has nothing to shard across)."""
+        return self.sharding == "fsdp" and self.dist.active
+
+    # ---- the model ----------------------------------------------------------------------------
+
+    def place(self, model: nn.Module) -> nn.Module:
+        """``model`` on this rank's device, its trainable modules sharded under ``fsdp``."""
+        model = model.to(self.device)
+        if self.sharded:
+            shard_world_model(model)
+        return model
+
+    def autocast(self):
+        """The forward pass's precision: bf16 autocast (matmuls and attention in bf16), or nothing."""
+        if self.precision == "bf16":
+            return torch.autocast(self.device.type, dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    def to_device(self, batch: dict) -> dict:
+        return {k: v.to(self.device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+
+    def sync_gradients(self, params) -> None:
+        """Average gradients over ranks: FSDP2 reduce-scatters them itself; replicas all-reduce."""
+        if not self.sharded:
+            self.dist.sync_gradients(params)
+
+    # ---- checkpoints ----------------------------------------------------------------------------
+
+    def model_state(self, model: nn.Module) -> dict[str, torch.Tensor]:
+        """The full state dict on the CPU (a collective under ``fsdp``: every rank must call it)."""
+        from torch.distributed.checkpoint.state_dict import get_model_state_dict
+
+        return get_model_state_dict(model, options=self._full())
+
+    def optimizer_state(self, model: nn.Module, optimizer: torch.optim.Optimizer) -> dict:
+        """The optimiser's full state keyed by parameter name (a collective under ``fsdp``)."""
+        from torch.distributed.checkpoint.state_dict import get_optimizer_state_dict
+
+        return get_optimizer_state_dict(model, optimizer, options=self._full())
+
+    def load_model_state(self, model: nn.Module, state: dict[str, torch.Tensor]) -> None:
+        from torch.distributed.checkpoint.state_dict import StateDictOptions, set_model_state_dict
+
+        set_model_state_dict(model, state, options=StateDictOptions(full_state_dict=True))
+
+    def load_optimizer_state(self, model: nn.Module, optimizer: torch.optim.Optimizer, state: dict) -> None:
+        from torch.distributed.checkpoint.state_dict import StateDictOptions, set_optimizer_state_dict
+
+        set_optimizer_state_dict(model, optimizer, state, options=StateDictOptions(full_state_dict=True))
+
+    def _full(self):
+        from torch.distributed.checkpoint.state_dict import StateDictOptions
+
+        # on the CPU; sharded tensors are gathered onto rank 0 only (the other ranks get {})
+        return StateDictOptions(full_state_dict=True, cpu_offload=True)
+
+
+def shard_world_model(model: nn.Module) -> None:
+    """Apply FSDP2 to the trainable modules of a :class:`WorldActionModel` (see the module docstring)."""
+    from torch.distributed.fsdp import fully_shard, register_fsdp_forward_method
+
+    for block in model.dit.blocks:
+        fully_shard(block)
+    fully_shard(model.dit)
+    for method in DIT_FORWARD_METHODS:
+        register_fsdp_forward_method(model.dit, method)
+    for name in ("adapter", "prefix2d", "context_encoder"):
+        module = getattr(model, name, None)
+        if module is not None and any(p.requires_grad for p in module.parameters()):
+            fully_shard(module)
+    from torch.distributed.tensor import DTensor
+
+    loose = [n for n, p in model.named_parameters() if p.requires_grad and not isinstance(p, DTensor)]
+    if loose:
+        raise UserError(f"compute.sharding = 'fsdp' left trainable parameters outside every FSDP unit: {loose[:3]}")
