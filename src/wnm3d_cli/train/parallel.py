@@ -16,6 +16,7 @@ optimiser state and take no gradient.
 from __future__ import annotations
 
 import contextlib
+import warnings
 from dataclasses import dataclass
 
 import torch
@@ -106,6 +107,10 @@ def shard_world_model(model: nn.Module) -> None:
     """Apply FSDP2 to the trainable modules of a :class:`WorldActionModel` (see the module docstring)."""
     from torch.distributed.fsdp import fully_shard, register_fsdp_forward_method
 
+    # Blocks return slices of their keys/values and the DiT and adapter reshaped outputs; FSDP2
+    # warns that an in-place op on such a view would skip its backward hook. Nothing here modifies
+    # them in place (the 2-rank tests match one process's gradients), so the warning is noise.
+    warnings.filterwarnings("ignore", message=r"FSDP2-wrapped module .* returned a view tensor")
     for block in model.dit.blocks:
         fully_shard(block)
     fully_shard(model.dit)
