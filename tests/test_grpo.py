@@ -242,6 +242,28 @@ def test_a_record_without_a_reward_field_is_refused():
         RewardRecord.from_chunk_row(row)
 
 
+def test_bf16_replay_of_unchanged_weights_gives_ratios_of_exactly_one(setup, tmp_path):
+    """Under bf16 autocast the DiT runs in bf16, yet a transition replayed with the weights that
+    sampled it has density ratio 1 to the bit: with the clip ranges at 5e-4 and 0.01, rounding
+    noise between the sampling and the replay passes would read as policy change."""
+    import dataclasses
+
+    from wnm3d_cli.train.grpo import GrpoSettings, GrpoTrainer
+
+    root, recipe_file = setup
+    recipe = load_recipe(recipe_file)
+    recipe = dataclasses.replace(recipe, compute=dataclasses.replace(recipe.compute, precision="bf16"),
+                                 grpo=dataclasses.replace(recipe.grpo, lr=0.0))
+    trainer = GrpoTrainer(recipe, GrpoSettings(init=root / "init3d", data=root / "records", out=tmp_path / "bf16"))
+    trainer.build()
+    seen = []
+    trainer.model.dit.blocks[0].ffn[0].register_forward_hook(lambda mod, args, out: seen.append(out.dtype))
+    record = trainer.update(0)
+    assert seen and set(seen) == {torch.bfloat16}
+    assert record["ratio_visual_max_dev"] == 0.0 and record["ratio_action_max_dev"] == 0.0
+    assert np.isfinite(record["loss"]) and np.isfinite(record["nav_reward_mean"])
+
+
 def _ddp_worker(rank, world, init_file, root, recipe_file, out, sharding):
     import dataclasses
 
