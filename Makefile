@@ -25,6 +25,8 @@ JOBS ?= 2
 # how each step is launched: e.g. LAUNCH="$(BIN)/torchrun --nproc_per_node 8 -m wnm3d_cli.cli" on a GPU node
 LAUNCH ?= $(WNM3D)
 STEP = OMP_NUM_THREADS=$(THREADS) $(LAUNCH)
+# steps with no ranks to split over (encoder pretraining, the ridge fit): one process even under torchrun
+SOLO = OMP_NUM_THREADS=$(THREADS) $(WNM3D)
 
 RUNS ?= runs
 RUN ?= $(RUNS)/$(RECIPE)
@@ -78,10 +80,10 @@ $(DATA)/astar/meta/info.json: | $(WNM3D)
 	$(STEP) collect-astar $(R) --out $(DATA)/astar --workers $(WORKERS)
 
 $(CKPT)/vae/final/config.json: $(DATA)/astar/meta/info.json
-	$(STEP) pretrain-vae $(R) --data $(DATA)/astar --out $(CKPT)/vae
+	$(SOLO) pretrain-vae $(R) --data $(DATA)/astar --out $(CKPT)/vae
 
 $(CKPT)/geometry/final/config.json: $(DATA)/astar/meta/info.json
-	$(STEP) pretrain-geo $(R) --data $(DATA)/astar --out $(CKPT)/geometry
+	$(SOLO) pretrain-geo $(R) --data $(DATA)/astar --out $(CKPT)/geometry
 
 # ---- Stage I and II per variant -----------------------------------------------------------------
 
@@ -102,7 +104,7 @@ $(DATA)/%/records2/meta/info.json: $(CKPT)/%/stage2/final/config.json
 	$(STEP) dagger-collect $(R) --variant $* --policy $(CKPT)/$*/stage2 --out $(DATA)/$*/records2 --workers $(WORKERS)
 
 $(DATA)/%.ridge.json: $(DATA)/%/meta/info.json
-	$(STEP) fit-flow-ridge $(R) --data $(DATA)/$* --out $@
+	$(SOLO) fit-flow-ridge $(R) --data $(DATA)/$* --out $@
 
 $(CKPT)/%/stage3/final/config.json: $(CKPT)/%/stage2/final/config.json $(DATA)/%/records2/meta/info.json $(DATA)/%/records2.ridge.json
 	$(STEP) grpo $(R) --variant $* --init $(CKPT)/$*/stage2 --data $(DATA)/$*/records2 \

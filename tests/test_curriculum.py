@@ -77,6 +77,18 @@ def test_the_dry_run_wires_the_eight_configurations(tmp_path):
         assert f"\n{target} " in help_text, target
 
 
+def test_under_torchrun_only_the_rank_aware_steps_are_launched_with_it(tmp_path):
+    """LAUNCH=torchrun starts every step that splits its work over ranks; encoder pretraining and
+    the ridge fit have no ranks, and several copies of them would race on one output folder."""
+    launch = "LAUNCH=torchrun --nproc_per_node 2 -m wnm3d_cli.cli"
+    lines = make(tmp_path, "-n", "ablation", launch).stdout.replace("\\\n", " ").splitlines()
+    for command in ("collect-astar", "sft", "dagger-collect", "grpo", "evaluate", "pretrain-vae", "pretrain-geo",
+                    "fit-flow-ridge"):
+        steps = [line for line in lines if f" {command} " in line]
+        launched = {line.split()[1] == "torchrun" for line in steps}  # OMP_NUM_THREADS=1 <launcher> ...
+        assert steps and launched == {command not in ("pretrain-vae", "pretrain-geo", "fit-flow-ridge")}, command
+
+
 def test_the_chain_builds_the_whole_ablation_and_its_report(clean):
     missing = [str(p) for p in ablation_files(clean) if not p.exists()]
     assert not missing

@@ -135,6 +135,17 @@ def test_bf16_autocast_runs_the_dit_in_bf16_and_keeps_the_loss_fp32(setup, tmp_p
     assert all(v.dtype == torch.float32 for k, v in state.items() if k.startswith("dit."))  # fp32 master weights
 
 
+def test_a_recipe_with_external_context_encoders_is_refused_before_anything_is_built(tmp_path):
+    from wnm3d_cli.train.grpo import GrpoSettings, GrpoTrainer
+
+    paper = load_recipe("paper")
+    with pytest.raises(UserError, match="umT5 and CLIP embeddings"):
+        SftTrainer(paper, SftSettings(data=[tmp_path / "none"], out=tmp_path / "out"))
+    with pytest.raises(UserError, match="umT5 and CLIP embeddings"):
+        GrpoTrainer(paper, GrpoSettings(init=tmp_path / "none", data=tmp_path / "none", out=tmp_path / "out"))
+    assert not (tmp_path / "out").exists()
+
+
 def test_foreign_inputs_are_refused(setup, tmp_path):
     root, recipe = setup
     SftTrainer(recipe, settings(root, tmp_path / "a", max_steps=1)).run()

@@ -53,7 +53,7 @@ from ..sim.scene import Scene, load_scene
 from .checkpoint import FINAL, check_compatible, open_checkpoint, prune, resume_run, save_checkpoint, step_path
 from .distributed import Distributed
 from .grpo_objective import StratumRatios, group_advantages, group_spread, ratio_stats, stage3_loss
-from .objective import frame_to_image, frames_to_video
+from .objective import frame_to_image, frames_to_video, require_embedded_context
 from .parallel import Placement
 from .sft import TrainingDiverged, truncate_log
 
@@ -132,6 +132,7 @@ def latents_to_frames(model: WorldActionModel, latents: torch.Tensor, batch: int
 
 class GrpoTrainer:
     def __init__(self, recipe: Recipe, settings: GrpoSettings, dist: Distributed | None = None):
+        require_embedded_context(recipe)
         self.recipe, self.s = recipe, settings
         self.dist = dist or Distributed.single()
         self.placement = Placement.resolve(recipe.compute, self.dist)

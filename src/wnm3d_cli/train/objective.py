@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from ..errors import UserError
 from ..flow.loss import drop_conditions, make_flow_batch, world_action_loss
 from ..flow.schedule import sample_block_indices, timestep_weights
 from ..models.world_model import WorldActionModel
@@ -25,6 +26,17 @@ def frames_to_video(frames_uint8: Tensor) -> Tensor:
 def frame_to_image(frame_uint8: Tensor) -> Tensor:
     """uint8 [B, H, W, 3] -> float [B, 3, H, W] in [-1, 1]."""
     return frame_uint8.permute(0, 3, 1, 2).float().div(127.5).sub(1.0)
+
+
+def require_embedded_context(recipe) -> None:
+    """Refuse at once a recipe whose context comes from external encoders this version cannot run.
+
+    ``model.context.kind = "umt5-clip"`` (the paper's) takes precomputed umT5 text embeddings and
+    CLIP image tokens; nothing here computes or stores them yet, so training would otherwise build
+    the full model and fail at its first batch."""
+    if recipe.model.context.kind != "embedded":
+        raise UserError(f"model.context.kind = {recipe.model.context.kind!r} needs precomputed umT5 and CLIP "
+                        f"embeddings, which this version cannot produce yet; train with an embedded-context recipe")
 
 
 def sample_generator(seed: int, step: int, sample_id: int) -> torch.Generator:

@@ -26,7 +26,7 @@ from ..data.reader import DatasetReader
 from ..models.world_model import WorldActionModel, build_model
 from .checkpoint import FINAL, check_compatible, open_checkpoint, prune, resume_run, save_checkpoint, step_path
 from .distributed import Distributed
-from .objective import world_action_objective
+from .objective import require_embedded_context, world_action_objective
 from .parallel import Placement
 
 
@@ -81,6 +81,7 @@ def _normalizer_matches(a: ActionNormalizer, b: ActionNormalizer) -> bool:
 
 class SftTrainer:
     def __init__(self, recipe: Recipe, settings: SftSettings, dist: Distributed | None = None):
+        require_embedded_context(recipe)
         self.recipe, self.s = recipe, settings
         self.dist = dist or Distributed.single()
         self.placement = Placement.resolve(recipe.compute, self.dist)
