@@ -276,6 +276,25 @@ def test_plan_is_the_training_encoding_and_the_guided_ode(policies):
     assert not np.allclose(action_g.numpy(), action.numpy(), rtol=0, atol=1e-3)
 
 
+def test_the_recipe_precision_sets_the_policy_autocast(policies):
+    """compute.precision reaches inference: bf16 plans run the DiT in bf16 and stay near the fp32 plan."""
+    policy, _ = policies
+    reqs = _requests(2, policy.history, seed=3)
+    bf16_recipe = dataclasses.replace(policy.recipe, compute=dataclasses.replace(policy.recipe.compute, precision="bf16"))
+    seen = []
+    hook = policy.model.dit.blocks[0].ffn[0].register_forward_hook(lambda mod, args, out: seen.append(out.dtype))
+    try:
+        fp32 = policy.plan(reqs)
+        assert set(seen) == {torch.float32}  # auto on the CPU
+        seen.clear()
+        bf16 = WnmPolicy(policy.model, policy.normalizer, bf16_recipe, policy.device).plan(reqs)
+    finally:
+        hook.remove()
+    assert set(seen) == {torch.bfloat16}
+    a, b = np.stack([p.normalized for p in fp32]), np.stack([p.normalized for p in bf16])
+    assert not np.array_equal(a, b) and np.abs(a - b).max() < 0.1  # measured 0.019 (actions reach 4.5)
+
+
 def test_decoding_uses_the_checkpoint_quantiles_exactly(policies):
     pa, pb = policies
     reqs = _requests(2, pa.history, seed=3)

@@ -18,7 +18,6 @@ replanning index), so a plan does not depend on which other episodes share its b
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import itertools
 import time
@@ -249,9 +248,10 @@ class WnmPolicy:
         return cls(model.to(device), normalizer, spec.recipe, device, spec)
 
     def _autocast(self):
-        if self.device.type == "cuda":
-            return torch.autocast("cuda", dtype=torch.bfloat16)
-        return contextlib.nullcontext()
+        """The recipe's ``compute.precision``: by default bf16 autocast on CUDA, as training uses."""
+        from ..train.parallel import autocast, resolve_precision
+
+        return autocast(self.device, resolve_precision(self.recipe.compute.precision, self.device))
 
     def _noise(self, seeds: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor]:
         videos, actions = [], []

@@ -39,10 +39,7 @@ class Placement:
     @classmethod
     def resolve(cls, compute: ComputeConfig, dist: Distributed, device: torch.device | str | None = None) -> "Placement":
         device = torch.device(device) if device is not None else dist.device
-        precision = compute.precision
-        if precision == "auto":
-            precision = "bf16" if device.type == "cuda" else "fp32"
-        return cls(dist, device, precision, compute.sharding)
+        return cls(dist, device, resolve_precision(compute.precision, device), compute.sharding)
 
     @property
     def sharded(self) -> bool:
@@ -59,10 +56,7 @@ class Placement:
         return model
 
     def autocast(self):
-        """The forward pass's precision: bf16 autocast (matmuls and attention in bf16), or nothing."""
-        if self.precision == "bf16":
-            return torch.autocast(self.device.type, dtype=torch.bfloat16)
-        return contextlib.nullcontext()
+        return autocast(self.device, self.precision)
 
     def to_device(self, batch: dict) -> dict:
         return {k: v.to(self.device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
@@ -101,6 +95,20 @@ class Placement:
 
         # on the CPU; sharded tensors are gathered onto rank 0 only (the other ranks get {})
         return StateDictOptions(full_state_dict=True, cpu_offload=True)
+
+
+def resolve_precision(precision: str, device: torch.device) -> str:
+    """The recipe's ``compute.precision`` on ``device``: ``auto`` is bf16 on CUDA, fp32 elsewhere."""
+    if precision == "auto":
+        return "bf16" if torch.device(device).type == "cuda" else "fp32"
+    return precision
+
+
+def autocast(device: torch.device, precision: str):
+    """The forward pass's precision: bf16 autocast (matmuls and attention in bf16), or nothing."""
+    if precision == "bf16":
+        return torch.autocast(torch.device(device).type, dtype=torch.bfloat16)
+    return contextlib.nullcontext()
 
 
 def shard_world_model(model: nn.Module) -> None:
