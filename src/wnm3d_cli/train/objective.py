@@ -16,6 +16,7 @@ from ..errors import UserError
 from ..flow.loss import drop_conditions, make_flow_batch, world_action_loss
 from ..flow.schedule import sample_block_indices, timestep_weights
 from ..models.world_model import WorldActionModel
+from ..recipe import Recipe
 
 
 def frames_to_video(frames_uint8: Tensor) -> Tensor:
@@ -28,7 +29,7 @@ def frame_to_image(frame_uint8: Tensor) -> Tensor:
     return frame_uint8.permute(0, 3, 1, 2).float().div(127.5).sub(1.0)
 
 
-def require_embedded_context(recipe) -> None:
+def require_embedded_context(recipe: Recipe) -> None:
     """Refuse at once a recipe whose context comes from external encoders this version cannot run.
 
     ``model.context.kind = "umt5-clip"`` (the paper's) takes precomputed umT5 text embeddings and

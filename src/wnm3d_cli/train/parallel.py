@@ -1,7 +1,7 @@
 """Where a training run computes: its device, its autocast precision, and how ranks share the model.
 
-`sft` and `grpo` call the same five operations whatever the recipe's ``[compute]`` says: place the
-model, run the forward pass under :meth:`Placement.autocast`, average gradients, and gather or
+`sft` and `grpo` make the same calls whatever the recipe's ``[compute]`` says: place the model and
+each batch, run the forward pass under :meth:`Placement.autocast`, average gradients, and gather or
 restore full state dicts for checkpoints. Checkpoints always hold full, unsharded tensors keyed by
 parameter name (``torch.distributed.checkpoint``'s state-dict API), so a run sharded with FSDP2
 writes the same ``model.safetensors`` layout as a one-process run, and the policy, `evaluate` and
