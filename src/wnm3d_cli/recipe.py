@@ -211,7 +211,7 @@ class SftConfig:
 
 @dataclass(frozen=True)
 class ComputeConfig:
-    """How `sft` and `grpo` use their hardware; the weights depend on it only through rounding.
+    """How `sft`, `grpo` and the policy use their hardware; results depend on it only through rounding.
 
     The paper trains in bf16 on many GPUs (Appendix A.4). ``auto`` precision is bf16 autocast on
     CUDA and fp32 elsewhere; ``bf16`` forces autocast on CPU too. Across torchrun ranks, ``replicate``
