@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 import pytest
+from cli_helpers import run as wnm3d
 
 ROOT = Path(__file__).resolve().parents[1]
 VARIANTS, CONFIGS, SPLITS = ("3d", "2d"), ("stage1", "stage2", "stage1grpo", "stage3"), ("seen", "unseen")
@@ -87,6 +88,14 @@ def test_under_torchrun_only_the_rank_aware_steps_are_launched_with_it(tmp_path)
         steps = [line for line in lines if f" {command} " in line]
         launched = {line.split()[1] == "torchrun" for line in steps}  # OMP_NUM_THREADS=1 <launcher> ...
         assert steps and launched == {command not in ("pretrain-vae", "pretrain-geo", "fit-flow-ridge")}, command
+
+
+@pytest.mark.parametrize("command", ["pretrain-vae", "pretrain-geo", "fit-flow-ridge"])
+def test_a_rankless_command_under_several_ranks_is_refused(tmp_path, command):
+    env = {**os.environ, "WORLD_SIZE": "2", "RANK": "1"}
+    proc = wnm3d(command, "--data", tmp_path / "data", "--out", tmp_path / "out", "--recipe", "smoke", check=False, env=env)
+    assert proc.returncode == 2 and "runs as one process, but WORLD_SIZE is 2" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1 and not (tmp_path / "out").exists()
 
 
 def test_the_chain_builds_the_whole_ablation_and_its_report(clean):

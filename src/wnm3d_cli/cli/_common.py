@@ -24,6 +24,14 @@ def distributed_selection(shard_index: int | None, num_shards: int | None) -> tu
         raise UserError("RANK and WORLD_SIZE must be integers") from None
 
 
+def require_one_process(command: str) -> None:
+    """Refuse a launch under torchrun with several ranks for a command that has none to split over:
+    every copy would train or fit the same thing and race to write one output."""
+    world = os.environ.get("WORLD_SIZE", "1")
+    if world not in ("", "1"):
+        raise UserError(f"{command} runs as one process, but WORLD_SIZE is {world}; launch it without torchrun")
+
+
 def training_processes():
     """This training process's place among torchrun's (one process when WORLD_SIZE is unset).
 

@@ -8,7 +8,7 @@ from typing import Optional
 
 import typer
 
-from ._common import console, progress
+from ._common import console, progress, require_one_process
 
 
 def fit_flow_ridge(
@@ -32,6 +32,7 @@ def fit_flow_ridge(
     from ..rewards.flow import ridge_document
     from ..rewards.flow_fit import fit_flow_ridge as fit
 
+    require_one_process("fit-flow-ridge")
     if recipe is None:
         info = read_json(data / "meta" / "info.json", "dataset info") if (data / "meta").is_dir() else {}
         recipe = info.get("recipe_name")

@@ -8,12 +8,13 @@ from pathlib import Path
 import typer
 
 from ..recipe import load_recipe
-from ._common import console, progress
+from ._common import console, progress, require_one_process
 
 
 def _run(module: str, data: Path, out: Path, recipe: str) -> None:
     from ..train.pretrain_run import pretrain, pretrained_metrics
 
+    require_one_process(f"pretrain-{'vae' if module == 'vae' else 'geo'}")
     r = load_recipe(recipe)
     steps = (r.model.vae if module == "vae" else r.model.geometry).pretrain_steps
     with progress() as bar:
