@@ -27,8 +27,8 @@ def distributed_selection(shard_index: int | None, num_shards: int | None) -> tu
 def require_one_process(command: str) -> None:
     """Refuse a launch under torchrun with several ranks for a command that has none to split over:
     every copy would train or fit the same thing and race to write one output."""
-    world = os.environ.get("WORLD_SIZE", "1")
-    if world not in ("", "1"):
+    _, world = distributed_selection(None, None)
+    if world > 1:
         raise UserError(f"{command} runs as one process, but WORLD_SIZE is {world}; launch it without torchrun")
 
 
@@ -43,10 +43,7 @@ def training_processes():
     if torch.cuda.is_available():
         torch.backends.cuda.matmul.allow_tf32 = True
         torch.backends.cudnn.allow_tf32 = True
-    try:
-        world = int(os.environ.get("WORLD_SIZE", "1"))
-    except ValueError:
-        raise UserError("WORLD_SIZE must be an integer") from None
+    _, world = distributed_selection(None, None)
     return Distributed.from_torchrun() if world > 1 else Distributed.single()
 
 

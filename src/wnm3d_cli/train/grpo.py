@@ -177,17 +177,17 @@ class GrpoTrainer:
                                            weight_decay=g.weight_decay)
 
     def _restore(self, ckpt) -> None:
-        self.placement.load_model_state(self.model, ckpt.state_dict())
-        self.placement.load_optimizer_state(self.model, self.optimizer, ckpt.training_state()["optimizer"]["optimizer"])
+        self.placement.restore(self.model, self.optimizer, ckpt)
 
     def _save(self, path: Path, update: int) -> None:
-        """Every rank gathers (a collective when sharded); the main rank writes."""
-        model_state = self.placement.model_state(self.model)
-        optimizer_state = self.placement.optimizer_state(self.model, self.optimizer)
-        if self.dist.is_main:
-            save_checkpoint(path, model_state=model_state, recipe=self.recipe,
-                            action_stats=self.normalizer.to_dict(), step=update, config=self.run_config,
-                            optimizer_state={"optimizer": optimizer_state}, training_state={"step": update})
+        """Called on every rank (gathering is a collective when sharded); the main rank writes."""
+        states = self.placement.gather(self.model, self.optimizer)
+        if states is None:
+            return
+        model_state, optimizer_state = states
+        save_checkpoint(path, model_state=model_state, recipe=self.recipe,
+                        action_stats=self.normalizer.to_dict(), step=update, config=self.run_config,
+                        optimizer_state={"optimizer": optimizer_state}, training_state={"step": update})
 
     # ---- one update -------------------------------------------------------------------------
 

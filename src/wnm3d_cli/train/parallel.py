@@ -68,33 +68,29 @@ class Placement:
 
     # ---- checkpoints ----------------------------------------------------------------------------
 
-    def model_state(self, model: nn.Module) -> dict[str, torch.Tensor]:
-        """The full state dict on the CPU (a collective under ``fsdp``: every rank must call it)."""
-        from torch.distributed.checkpoint.state_dict import get_model_state_dict
+    def gather(self, model: nn.Module, optimizer: torch.optim.Optimizer) -> tuple[dict, dict] | None:
+        """(model state, optimiser state keyed by parameter name), full and on the CPU, for the main
+        rank to write; None on the other ranks. Every rank must call it: under ``fsdp`` it is a
+        collective; replicas hold the whole state already, so only the main rank copies it."""
+        from torch.distributed.checkpoint.state_dict import StateDictOptions, get_model_state_dict, get_optimizer_state_dict
 
-        return get_model_state_dict(model, options=self._full())
+        if not (self.sharded or self.dist.is_main):
+            return None
+        # sharded tensors are gathered onto rank 0 only (the other ranks get {})
+        full = StateDictOptions(full_state_dict=True, cpu_offload=True)
+        states = get_model_state_dict(model, options=full), get_optimizer_state_dict(model, optimizer, options=full)
+        return states if self.dist.is_main else None
 
-    def optimizer_state(self, model: nn.Module, optimizer: torch.optim.Optimizer) -> dict:
-        """The optimiser's full state keyed by parameter name (a collective under ``fsdp``)."""
-        from torch.distributed.checkpoint.state_dict import get_optimizer_state_dict
+    def restore(self, model: nn.Module, optimizer: torch.optim.Optimizer, ckpt) -> dict:
+        """Load a checkpoint's full weights and optimiser state (re-sharding them under ``fsdp``);
+        returns everything else its ``optimizer.pt`` holds (a scheduler's state)."""
+        from torch.distributed.checkpoint.state_dict import StateDictOptions, set_model_state_dict, set_optimizer_state_dict
 
-        return get_optimizer_state_dict(model, optimizer, options=self._full())
-
-    def load_model_state(self, model: nn.Module, state: dict[str, torch.Tensor]) -> None:
-        from torch.distributed.checkpoint.state_dict import StateDictOptions, set_model_state_dict
-
-        set_model_state_dict(model, state, options=StateDictOptions(full_state_dict=True))
-
-    def load_optimizer_state(self, model: nn.Module, optimizer: torch.optim.Optimizer, state: dict) -> None:
-        from torch.distributed.checkpoint.state_dict import StateDictOptions, set_optimizer_state_dict
-
-        set_optimizer_state_dict(model, optimizer, state, options=StateDictOptions(full_state_dict=True))
-
-    def _full(self):
-        from torch.distributed.checkpoint.state_dict import StateDictOptions
-
-        # on the CPU; sharded tensors are gathered onto rank 0 only (the other ranks get {})
-        return StateDictOptions(full_state_dict=True, cpu_offload=True)
+        full = StateDictOptions(full_state_dict=True)
+        saved = ckpt.training_state()["optimizer"]
+        set_model_state_dict(model, ckpt.state_dict(), options=full)
+        set_optimizer_state_dict(model, optimizer, saved["optimizer"], options=full)
+        return saved
 
 
 def resolve_precision(precision: str, device: torch.device) -> str:

@@ -156,17 +156,14 @@ class SftTrainer:
     # ---- the loop ---------------------------------------------------------------------------
 
     def _restore(self, ckpt) -> None:
-        self.placement.load_model_state(self.model, ckpt.state_dict())
-        saved = ckpt.training_state()["optimizer"]
-        self.placement.load_optimizer_state(self.model, self.optimizer, saved["optimizer"])
-        self.scheduler.load_state_dict(saved["scheduler"])
+        self.scheduler.load_state_dict(self.placement.restore(self.model, self.optimizer, ckpt)["scheduler"])
 
     def _save(self, path: Path, step: int) -> None:
-        """Every rank gathers (a collective when sharded); the main rank writes."""
-        model_state = self.placement.model_state(self.model)
-        optimizer_state = self.placement.optimizer_state(self.model, self.optimizer)
-        if not self.dist.is_main:
+        """Called on every rank (gathering is a collective when sharded); the main rank writes."""
+        states = self.placement.gather(self.model, self.optimizer)
+        if states is None:
             return
+        model_state, optimizer_state = states
         save_checkpoint(
             path,
             model_state=model_state,
