@@ -22,8 +22,8 @@ the machine is shared: compare the ratios, not absolute numbers from different r
 Every measurement runs in a fresh process on the same task ids within a repeat (nothing cached
 between measurements); each repeat takes new task ids.
 
-    .venv/bin/python benchmarks/bench_collect.py [--resolution 64x128] [--tasks 64] [--repeats 3]
-        [--workers 1 2] [--tasks-per-shard 16] [--recipe cpu] [--no-cold] [--json]
+    .venv/bin/python benchmarks/bench_collect.py [--resolution 64x128] [--tasks 96] [--repeats 3]
+        [--workers 1 2] [--tasks-per-shard 24] [--recipe cpu] [--no-cold] [--json]
 """
 
 from __future__ import annotations
@@ -271,9 +271,9 @@ def stages(recipe, jobs: list[ShardJob]) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--resolution", default="64x128")
-    parser.add_argument("--tasks", type=int, default=64)
-    parser.add_argument("--tasks-per-shard", type=int, default=16,
-                        help="16 = the goal group: a group split over two workers is swept by both")
+    parser.add_argument("--tasks", type=int, default=96)
+    parser.add_argument("--tasks-per-shard", type=int, default=24,
+                        help="a multiple of the goal group (6): a group split over two workers is swept by both")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--recipe", default="cpu", help="base recipe (its resolution is replaced)")

@@ -56,6 +56,33 @@ def test_a_shard_commits_with_its_episodes_table(tmp_path):
     assert list((tmp_path / "frames").iterdir()) == []
 
 
+def test_encoded_frames_are_stored_uncompressed_and_without_statistics(tmp_path):
+    from wnm3d_cli.data.shards import write_table
+
+    path = tmp_path / "frames.parquet"
+    write_table(path, _frames_table())
+    group = pq.ParquetFile(path).metadata.row_group(0)
+    columns = {group.column(i).path_in_schema: group.column(i) for i in range(group.num_columns)}
+    assert set(columns) == {"episode_index", "frame_index", "pose.list.element", "image", "depth"}
+    assert columns["image"].compression == "UNCOMPRESSED" and not columns["image"].is_stats_set
+    assert columns["depth"].compression == "ZSTD" and not columns["depth"].is_stats_set
+    for name in ("episode_index", "frame_index", "pose.list.element"):
+        assert columns[name].compression == "ZSTD" and columns[name].is_stats_set
+    again = tmp_path / "again.parquet"
+    write_table(again, _frames_table())
+    assert again.read_bytes() == path.read_bytes()
+
+
+def test_a_dataset_of_another_training_task_sampler_is_refused(tmp_path):
+    folder = tmp_path / "data"
+    manifest = manifest_for("astar", SMOKE, 8)
+    prepare_output(folder, manifest)
+    older = {**manifest, "training_tasks": manifest["training_tasks"] - 1}
+    atomic_write_json(folder / "meta" / "manifest.json", older)
+    with pytest.raises(UserError, match="training_tasks"):
+        prepare_output(folder, manifest)
+
+
 def test_truncated_shard_is_a_one_line_error(tmp_path):
     path = tmp_path / "frames.parquet"
     pq.write_table(_frames_table(), path)

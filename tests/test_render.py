@@ -197,6 +197,26 @@ def test_batched_equals_one_by_one():
             np.testing.assert_array_equal(out.depth[i], single.depth[0])
 
 
+def test_reused_frame_buffers_give_the_same_frames_and_grow_when_needed():
+    from wnm3d_cli.sim.render import FrameBuffers
+
+    scene = load_scene("seen-0001")
+    short = np.array([[4.0, 3.0, 0.5], [5.0, 4.0, -1.0]])
+    longer = np.array([[6.0, 3.5, 2.5], [4.0, 3.0, 0.5], [3.0, 3.0, 1.0]])
+    buffers = FrameBuffers()
+    first = Renderer(scene, CAM).render(short, buffers)
+    np.testing.assert_array_equal(first.rgb, Renderer(scene, CAM).render(short).rgb)
+    again = Renderer(scene, CAM).render(short[:1], buffers)
+    assert np.shares_memory(first.rgb, again.rgb)  # the same memory: no fresh pages per call
+    grown = Renderer(scene, CAM).render(longer, buffers)
+    fresh = Renderer(scene, CAM).render(longer)
+    np.testing.assert_array_equal(grown.rgb, fresh.rgb)
+    np.testing.assert_array_equal(grown.depth, fresh.depth)
+    other = Renderer(scene, Camera(8, 16)).render(short, buffers)  # another resolution reallocates
+    assert other.rgb.shape == (2, 8, 16, 3)
+    np.testing.assert_array_equal(other.rgb, Renderer(scene, Camera(8, 16)).render(short).rgb)
+
+
 def test_thread_count_does_not_change_the_output():
     import numba
 

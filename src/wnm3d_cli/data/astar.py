@@ -28,7 +28,7 @@ import pyarrow as pa
 from ..expert import ExpertPlan
 from ..recipe import Recipe
 from ..sim.episodes import Episode, prepare_scene, training_task
-from ..sim.render import Camera, Renderer, render_threads
+from ..sim.render import Camera, FrameBuffers, Renderer, render_threads
 from ..sim.scene import load_scene
 from . import schema
 from .images import depth_mm, encode_rgb_batch
@@ -82,10 +82,11 @@ def produce_shard(recipe: Recipe, job: ShardJob, timings: dict[str, float] | Non
         prefetch = render_threads() > 1
     episodes: dict[str, list] = {f.name: [] for f in schema.EPISODES}
     frame_episode, frame_index, frame_pose, images, depths, routes = [], [], [], [], [], []
+    buffers = FrameBuffers()  # each trajectory is encoded before the next is rendered into the same memory
     for task_id, task, plan in _planned(recipe, range(job.start, job.stop), clock, prefetch):
         poses = np.column_stack([plan.points, plan.headings])
         with clock("rendering"):
-            out = _renderer(task.scene_id, camera).render(poses)
+            out = _renderer(task.scene_id, camera).render(poses, buffers)
         with clock("encoding"):
             images.extend(encode_rgb_batch(out.rgb, recipe.data.image_format, recipe.data.jpeg_quality))
             depths.append(depth_mm(out.depth))

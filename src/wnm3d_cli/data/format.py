@@ -25,6 +25,7 @@ from .. import __version__
 from ..errors import UserError
 from ..io import atomic_write_json
 from ..recipe import Recipe, first_difference
+from ..sim.episodes import TRAINING_TASKS_VERSION
 from ..sim.scene import BENCHMARK_VERSION
 
 SCHEMA_VERSION = 1
@@ -60,6 +61,7 @@ def manifest_for(kind: str, recipe: Recipe, tasks: int, extra: dict[str, Any] | 
         "schema_version": SCHEMA_VERSION,
         "kind": kind,
         "benchmark": BENCHMARK_VERSION,
+        "training_tasks": TRAINING_TASKS_VERSION,
         "recipe_name": recipe.name,
         "data_recipe_hash": data_recipe_hash(recipe),
         "data_recipe": data_recipe_view(recipe),

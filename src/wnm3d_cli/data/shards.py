@@ -35,17 +35,40 @@ class ShardJob:
     stop: int
 
 
+# Columns of encoded frames (JPEG/PNG bytes): zstd finds nothing in them but the repeated JPEG
+# headers, and costs a quarter of the writing at 160x320, so they are stored as they are. Neither
+# they nor the raw depth get min/max statistics, which no reader can use.
+ENCODED_COLUMNS = frozenset({"image", "future_images"})
+OPAQUE_COLUMNS = ENCODED_COLUMNS | {"depth"}
+
+
+def _leaf_paths(field: pa.Field, prefix: str = "") -> list[str]:
+    """Parquet column paths of an Arrow field (a list's values sit under `<name>.list.element`)."""
+    path = prefix + field.name
+    if pa.types.is_list(field.type) or pa.types.is_fixed_size_list(field.type) or pa.types.is_large_list(field.type):
+        return _leaf_paths(field.type.value_field.with_name("element"), path + ".list.")
+    if pa.types.is_struct(field.type):
+        return [leaf for child in field.type for leaf in _leaf_paths(child, path + ".")]
+    return [path]
+
+
 def write_table(path: Path, table: pa.Table, row_group_size: int | None = None) -> None:
     """Deterministic Parquet bytes: fixed compression, no wall-clock metadata, one row group per table
     unless `row_group_size` says otherwise."""
+    compression, statistics = {}, []
+    for field in table.schema:
+        for leaf in _leaf_paths(field):
+            compression[leaf] = "none" if field.name in ENCODED_COLUMNS else "zstd"
+            if field.name not in OPAQUE_COLUMNS:
+                statistics.append(leaf)
     with atomic_path(path) as tmp:
         pq.write_table(
             table,
             tmp,
-            compression="zstd",
-            compression_level=1,
+            compression=compression,
+            compression_level={leaf: 1 for leaf, codec in compression.items() if codec == "zstd"},
             use_dictionary=["scene_id", "map_hash", "instruction", "episode_id"],
-            write_statistics=True,
+            write_statistics=statistics,
             row_group_size=max(1, row_group_size or table.num_rows),
             store_schema=True,
         )

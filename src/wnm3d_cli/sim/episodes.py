@@ -13,12 +13,14 @@ few metres to about 15 m, like Room-to-Room paths; the minimum stays clearly abo
 success distance.
 
 Training tasks (:func:`training_task`) come in groups of `TRAIN_GOAL_GROUP` consecutive indices
-that share a scene and a sequence of candidate goals: a task takes the first goal of its group's
-sequence with floor near its target length (the window widening with each goal tried). A goal's
-geodesic field -- one any-angle sweep, once the dominant cost of collecting a demonstration --
-then serves the whole group (fewer sweeps per task: 1.3 without groups), while each task keeps
-its own target length, start, heading and instruction. Groups visit the seen scenes in cycles of
-a seeded permutation, so every scene gets a group before any gets a second. The official splits keep one goal per episode (:func:`sample_episode`, frozen).
+that share a scene and a sequence of candidate goals. A task tries `WINDOWS_PER_GOAL` ever wider
+length windows around its target on a goal before it moves on to the next goal of the sequence.
+A goal's geodesic field -- one any-angle sweep, once the dominant cost of collecting a
+demonstration -- then serves the whole group (0.19 sweeps per task, against 1.3 with a goal of its
+own per task and a window per goal), while each task keeps its own target length, start, heading and
+instruction. Groups visit the seen scenes in cycles of a seeded permutation, so every scene gets a
+group before any gets a second. The official splits keep one goal per episode
+(:func:`sample_episode`, frozen).
 """
 
 from __future__ import annotations
@@ -59,9 +61,15 @@ ATTEMPTS = 24
 COINCIDE_M = 1.0  # a training task this close (start and goal) to an evaluation episode coincides
 # consecutive training tasks sharing a scene and a goal sequence: larger groups sweep less (one
 # field serves more tasks) but repeat goals more and, in a small task set, reach fewer scenes
-# (the first 120 * G tasks visit every seen scene once per G-task group). 4 keeps the cpu
-# recipe's 800 tasks on all 120 seen scenes; 16 would leave 70 of them unseen in training.
-TRAIN_GOAL_GROUP = 4
+# (the first 120 * G tasks visit every seen scene once per G-task group). 6 keeps the cpu
+# recipe's 800 tasks on all 120 seen scenes; 8 would leave 20 of them unseen in training.
+TRAIN_GOAL_GROUP = 6
+# length windows a task tries on one goal before the next (each new goal costs a sweep). Against
+# one window per goal (with groups of 4), on the first 1200 tasks: 0.19 instead of 0.44 sweeps per
+# task, the median miss of the target length 0.34 m (0.33), the 4-12 m bins within 10 % of their
+# counts, 12-15 m holding 227 tasks instead of 274 (long targets take what the first goal offers)
+WINDOWS_PER_GOAL = 6
+TRAINING_TASKS_VERSION = 2  # of the sampler below; datasets record it, since a change redraws every task
 _REDRAWS_PER_GOAL = 4  # coincidence redraws of a training task before it moves on to the next goal
 _GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
 _SPLIT_DIR = "splits"
@@ -406,7 +414,7 @@ def prepare_scene(scene_id: str) -> None:
 
 def _training_candidate(scene_id: str, seed: int, group: int, index: int, attempt: int,
                         avoid: Sequence[Episode]) -> Episode | str:
-    """Like :func:`sample_episode`, but trial k uses goal k of the group's shared goal sequence.
+    """Like :func:`sample_episode`, but trial k uses goal k // WINDOWS_PER_GOAL of the group's shared sequence.
 
     A redrawn candidate (`attempt` > 0: the last one coincided with an episode of `avoid`) first
     tries other starts for the same goals, and every `_REDRAWS_PER_GOAL` attempts skips a goal,
@@ -418,10 +426,12 @@ def _training_candidate(scene_id: str, seed: int, group: int, index: int, attemp
     target = target_length(index)
     skip = attempt // _REDRAWS_PER_GOAL
     for trial in range(ATTEMPTS):
-        # the window widens with every goal tried (each costs a sweep): lengths stay spread over
-        # LENGTH_RANGE_M, just not matched to the target as tightly as the official splits'
+        # the window widens with every trial, and every WINDOWS_PER_GOAL trials the goal changes
+        # (each goal costs a sweep): lengths stay spread over LENGTH_RANGE_M, just not matched to
+        # the target as tightly as the official splits'
         window = LENGTH_WINDOW_M * (1 + trial)
-        episode = _try_start(scene, TRAIN_SPLIT, episode_id, goals.get(skip + trial), target, window, rng, avoid)
+        goal = goals.get(skip + trial // WINDOWS_PER_GOAL)
+        episode = _try_start(scene, TRAIN_SPLIT, episode_id, goal, target, window, rng, avoid)
         if episode is not None:
             return episode  # an Episode, or _COINCIDENT: the caller redraws with the next attempt
     raise RuntimeError(f"no training task found for {seed}/{index} in {scene_id} after {ATTEMPTS} trials")

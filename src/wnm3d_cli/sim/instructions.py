@@ -101,7 +101,7 @@ def _rect_distance(xy: np.ndarray, bounds) -> np.ndarray:
 
 def _room_runs(scene: Scene, samples: np.ndarray) -> list[tuple[int, int, int]]:
     """(room, first sample, last sample) runs along the route, short visits folded away."""
-    rooms = np.array([scene.room_at(float(x), float(y)) for x, y in samples], dtype=np.int64)
+    rooms = scene.rooms_at(samples)
     for i in range(1, len(rooms)):  # walls/outside cells (should not occur on a valid route) keep the last room
         if rooms[i] < 0:
             rooms[i] = rooms[i - 1]

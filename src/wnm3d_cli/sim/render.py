@@ -106,6 +106,28 @@ class RenderOutput:
     poses: np.ndarray  # (N, 3) float64 (x, y, yaw) the frames were rendered at
 
 
+class FrameBuffers:
+    """Output arrays reused by consecutive render calls that consume each result before the next.
+
+    Collection renders a trajectory, encodes it and renders the next one: fresh arrays of a
+    trajectory's size (14 MB at 160x320) fault in page by page on every call, which costs 6-10 %
+    of the rendering there. A RenderOutput drawn from these buffers is a view into them, valid
+    until the next call that uses them."""
+
+    def __init__(self) -> None:
+        self._rgb = np.empty((0, 0, 0, 3), dtype=np.uint8)
+        self._depth = np.empty((0, 0, 0), dtype=np.float32)
+
+    def take(self, n: int, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+        if self._rgb.shape[1:3] != (height, width):
+            self._rgb = np.empty((0, height, width, 3), dtype=np.uint8)
+        if self._rgb.shape[0] < n:
+            frames = max(n, 2 * self._rgb.shape[0])  # a longer trajectory: grow with room to spare
+            self._rgb = np.empty((frames, height, width, 3), dtype=np.uint8)
+            self._depth = np.empty((frames, height, width), dtype=np.float32)
+        return self._rgb[:n], self._depth[:n]
+
+
 _RESOLUTION = re.compile(r"^\s*(\d+)\s*[xX]\s*(\d+)\s*$")
 
 
@@ -595,11 +617,15 @@ def _as_poses(poses) -> np.ndarray:
     return np.ascontiguousarray(arr)
 
 
-def _launch(pack: _Pack, frame_scene: np.ndarray, poses: np.ndarray, camera: Camera) -> RenderOutput:
+def _launch(pack: _Pack, frame_scene: np.ndarray, poses: np.ndarray, camera: Camera,
+            buffers: FrameBuffers | None = None) -> RenderOutput:
     n = len(poses)
     H, W = int(camera.height), int(camera.width)
-    rgb = np.empty((n, H, W, 3), dtype=np.uint8)
-    depth = np.empty((n, H, W), dtype=np.float32)
+    if buffers is None:
+        rgb = np.empty((n, H, W, 3), dtype=np.uint8)
+        depth = np.empty((n, H, W), dtype=np.float32)
+    else:
+        rgb, depth = buffers.take(n, H, W)
     if n:
         bank = texture_bank()
         args = (
@@ -619,10 +645,11 @@ class Renderer:
         self.scene = scene
         self.camera = camera
 
-    def render(self, poses) -> RenderOutput:
+    def render(self, poses, buffers: FrameBuffers | None = None) -> RenderOutput:
+        """Frames at `poses`; with `buffers`, written into (and valid until the next use of) them."""
         poses = _as_poses(poses)
         pack = _pack_for([self.scene])
-        return _launch(pack, np.zeros(len(poses), dtype=np.int64), poses, self.camera)
+        return _launch(pack, np.zeros(len(poses), dtype=np.int64), poses, self.camera, buffers)
 
 
 def render_many(scenes_and_poses: Iterable[tuple[Scene, np.ndarray]], camera: Camera) -> list[RenderOutput]:

@@ -17,7 +17,7 @@ import numpy as np
 from scipy import ndimage
 
 from ..errors import UserError
-from .geometry import world_cell
+from .geometry import world_cell, world_to_pixel
 
 BENCHMARK_VERSION = "homes-v1"
 SCENE_SETS = {"seen": 120, "unseen": 40}
@@ -164,6 +164,15 @@ class Scene:
         if 0 <= r < self.shape[0] and 0 <= c < self.shape[1]:
             return int(self.room_map[r, c])
         return -1
+
+    def rooms_at(self, xy: np.ndarray) -> np.ndarray:
+        """`room_at` of every (N, 2) world point at once (int64; -1 off the map)."""
+        rc = world_to_pixel(np.asarray(xy, dtype=np.float64).reshape(-1, 2), self.resolution)
+        rows, cols = self.shape
+        inside = (rc[:, 0] >= 0) & (rc[:, 0] < rows) & (rc[:, 1] >= 0) & (rc[:, 1] < cols)
+        out = np.full(len(rc), -1, dtype=np.int64)
+        out[inside] = self.room_map[rc[inside, 0], rc[inside, 1]]
+        return out
 
     def is_free(self, x: float, y: float, dilation_px: int = AGENT_DILATION_PX) -> bool:
         r, c = self.cell(x, y)
