@@ -398,10 +398,16 @@ def training_task(index: int, seed: int) -> Episode:
 
 def training_scene(index: int, seed: int) -> str:
     """The seen scene of training task `index` (shared by its goal group)."""
+    cycle, position = divmod(index // TRAIN_GOAL_GROUP, len(scene_ids("seen")))
+    return _scene_cycle(seed, cycle)[position]
+
+
+@functools.lru_cache(maxsize=64)
+def _scene_cycle(seed: int, cycle: int) -> tuple[str, ...]:
+    """The seen scenes in the order one cycle of goal groups visits them."""
     ids = scene_ids("seen")
-    cycle, position = divmod(index // TRAIN_GOAL_GROUP, len(ids))
     order = np.random.default_rng(_seed(f"train/{seed}/scenes", cycle)).permutation(len(ids))
-    return ids[int(order[position])]
+    return tuple(ids[int(k)] for k in order)
 
 
 def prepare_scene(scene_id: str) -> None:

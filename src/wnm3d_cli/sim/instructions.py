@@ -92,10 +92,12 @@ def _turn_word(angle_rad: float) -> str:
     return "left" if deg > 0 else "right"  # yaw is counter-clockwise: positive turns are left
 
 
-def _rect_distance(xy: np.ndarray, bounds) -> np.ndarray:
-    x0, y0, x1, y1 = bounds
-    dx = np.maximum(np.maximum(x0 - xy[:, 0], xy[:, 0] - x1), 0.0)
-    dy = np.maximum(np.maximum(y0 - xy[:, 1], xy[:, 1] - y1), 0.0)
+def _rect_distances(xy: np.ndarray, bounds: np.ndarray) -> np.ndarray:
+    """(L, N) distances from N points to L axis-aligned rectangles (x0, y0, x1, y1); 0 inside."""
+    x, y = xy[None, :, 0], xy[None, :, 1]
+    x0, y0, x1, y1 = (bounds[:, k, None] for k in range(4))
+    dx = np.maximum(np.maximum(x0 - x, x - x1), 0.0)
+    dy = np.maximum(np.maximum(y0 - y, y - y1), 0.0)
     return np.hypot(dx, dy)
 
 
@@ -188,13 +190,14 @@ def describe_route(scene: Scene, route, start_yaw: float | None = None) -> list[
     goal = samples[-1]
     goal_room = runs[-1][0]
     stop_lm, relation = -1, ""
-    best = STOP_LANDMARK_M
-    for lm in scene.landmarks:
-        if lm.room != goal_room:
-            continue
-        d = float(_rect_distance(goal[None], lm.bounds)[0])
-        if d < best:
-            best, stop_lm = d, lm.index
+    landmarks = scene.landmarks
+    bounds = np.array([lm.bounds for lm in landmarks], dtype=np.float64).reshape(-1, 4)
+    to_goal = _rect_distances(goal[None], bounds)[:, 0]
+    in_room = [i for i, lm in enumerate(landmarks) if lm.room == goal_room]
+    if in_room:
+        nearest = in_room[int(np.argmin(to_goal[in_room]))]  # the first of equals, as a strict < scan
+        if to_goal[nearest] < STOP_LANDMARK_M:
+            stop_lm = landmarks[nearest].index
     if stop_lm >= 0:
         back = min(int(np.searchsorted(arc, total - HEADING_LOOKAHEAD_M)), len(samples) - 2)
         last_dir = samples[-1] - samples[back]
@@ -204,10 +207,10 @@ def describe_route(scene: Scene, route, start_yaw: float | None = None) -> list[
 
     passes = []
     tangents = np.gradient(samples, axis=0)
-    for lm in scene.landmarks:
+    along = _rect_distances(samples, bounds)
+    for lm, dist in zip(landmarks, along):
         if lm.index == stop_lm:
             continue
-        dist = _rect_distance(samples, lm.bounds)
         k = int(np.argmin(dist))
         if dist[k] >= PASS_DIST_M or arc[k] < 0.5 or arc[k] > total - 0.8:
             continue
