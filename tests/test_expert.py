@@ -175,6 +175,33 @@ def test_one_move_rule_for_astar_and_the_sweep():
             assert table[r, c] == want, (r, c)
 
 
+def test_a_free_box_between_the_end_cells_means_a_clear_sight_line():
+    # the sweep's shortcut: a segment whose end cells span a free box is clear without walking it,
+    # for any segment -- lattice corners, axis-aligned and 45-degree ones, sub-cell start points
+    from wnm3d_cli.expert.geodesic import _blocked_counts, _box_free
+    from wnm3d_cli.sim.motion import segment_hit
+
+    rng = np.random.default_rng(5)
+    grid = rng.random((40, 50)) < 0.08
+    table = _blocked_counts(grid)
+    want = np.zeros((41, 51), dtype=np.int64)
+    want[1:, 1:] = grid.astype(np.int64).cumsum(0).cumsum(1)
+    np.testing.assert_array_equal(table, want)
+    settled = 0
+    for _ in range(20000):
+        r0, c0, r1, c1 = rng.integers(0, 40), rng.integers(0, 50), rng.integers(0, 40), rng.integers(0, 50)
+        kind = rng.integers(4)
+        if kind == 1:
+            r1 = r0 + (c1 - c0) if 0 <= r0 + (c1 - c0) < 40 else r0  # 45 degrees: through lattice corners
+        start = (c0 + 0.5, r0 + 0.5) if kind < 3 else (c0 + rng.random(), r0 + rng.random())
+        if grid[r0, c0] or grid[r1, c1]:
+            continue
+        if _box_free(table, r0, c0, r1, c1):
+            settled += 1
+            assert segment_hit(grid, start[0], start[1], c1 + 0.5, r1 + 0.5) > 1.0, (start, r1, c1)
+    assert settled > 1000
+
+
 def test_heap_pops_like_a_swapping_binary_heap_ties_included():
     # the hole-moving sifts must leave the layout (so the order of equal keys) of textbook swapping
     from wnm3d_cli.expert.astar import heap_pop, heap_push
