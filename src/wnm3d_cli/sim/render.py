@@ -119,10 +119,9 @@ class FrameBuffers:
         self._depth = np.empty((0, 0, 0), dtype=np.float32)
 
     def take(self, n: int, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
-        if self._rgb.shape[1:3] != (height, width):
-            self._rgb = np.empty((0, height, width, 3), dtype=np.uint8)
-        if self._rgb.shape[0] < n:
-            frames = max(n, 2 * self._rgb.shape[0])  # a longer trajectory: grow with room to spare
+        held = self._rgb.shape[0] if self._rgb.shape[1:3] == (height, width) else 0
+        if held < n or held == 0:
+            frames = max(n, 2 * held)  # a longer trajectory: grow with room to spare
             self._rgb = np.empty((frames, height, width, 3), dtype=np.uint8)
             self._depth = np.empty((frames, height, width), dtype=np.float32)
         return self._rgb[:n], self._depth[:n]
