@@ -89,8 +89,8 @@ def _sweep(grid, su, sv, g0, sr, sc):
 
     The traversal of a sight line only visits cells between its end cells (it is monotone; a
     corner crossing's two extra cells lie between them too), so when that box holds no blocked
-    cell the line is clear without walking it. That settles 43 % of the lines on the benchmark's
-    maps, with the same answers, and the sweep takes 0.86 of the time."""
+    cell the line is clear without walking it. That settles about 40 % of the lines on the
+    benchmark's maps, with the same answers, and the sweep takes 0.86 of the time."""
     rows, cols = grid.shape
     n = rows * cols
     allowed = moves(grid)
