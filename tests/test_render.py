@@ -215,6 +215,8 @@ def test_reused_frame_buffers_give_the_same_frames_and_grow_when_needed():
     other = Renderer(scene, Camera(8, 16)).render(short, buffers)  # another resolution reallocates
     assert other.rgb.shape == (2, 8, 16, 3)
     np.testing.assert_array_equal(other.rgb, Renderer(scene, Camera(8, 16)).render(short).rgb)
+    none = Renderer(scene, Camera(4, 8)).render(np.empty((0, 3)), buffers)  # no frames, new resolution
+    assert none.rgb.shape == (0, 4, 8, 3) and none.depth.shape == (0, 4, 8)
 
 
 def test_thread_count_does_not_change_the_output():
