@@ -214,7 +214,7 @@ def _stages(recipe, jobs: list[ShardJob]) -> dict:
     from wnm3d_cli.expert import geodesic
     from wnm3d_cli.sim import episodes
 
-    numba.set_num_threads(1)
+    _single_threaded_worker()
     cpu0 = time.process_time()
     scene_ids = scenes_of(recipe, jobs)
     for sid in scene_ids:

@@ -2,6 +2,8 @@
 
 import dataclasses
 import json
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor
 
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -11,7 +13,7 @@ from wnm3d_cli.data import schema
 from wnm3d_cli.data.format import (
     check_schema, data_recipe_hash, manifest_for, prepare_output, read_parquet, shard_ranges,
 )
-from wnm3d_cli.data.shards import clean, shard_complete, write_shard
+from wnm3d_cli.data.shards import _single_threaded_worker, clean, shard_complete, write_shard
 from wnm3d_cli.errors import UserError
 from wnm3d_cli.io import atomic_write_json
 from wnm3d_cli.recipe import load_recipe
@@ -123,3 +125,17 @@ def test_output_folder_guards(tmp_path):
     atomic_write_json(tmp_path / "a" / "meta" / "manifest.json", bad)
     with pytest.raises(UserError, match="schema version 0"):
         prepare_output(tmp_path / "a", manifest)
+
+
+def _compute_threads() -> tuple[int, int]:
+    import cv2
+    import numba
+
+    return numba.get_num_threads(), cv2.getNumThreads()
+
+
+def test_pool_workers_compute_on_one_thread_each():
+    """Collection workers share the cores: neither numba's nor OpenCV's pool may add threads that spin."""
+    with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
+                             initializer=_single_threaded_worker) as pool:
+        assert pool.submit(_compute_threads).result() == (1, 1)

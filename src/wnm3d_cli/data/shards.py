@@ -141,9 +141,11 @@ def _single_threaded_worker() -> None:
     Runs first in a freshly spawned worker, before torch is imported, so the OpenMP setting holds.
     """
     os.environ["OMP_NUM_THREADS"] = "1"
+    import cv2
     import numba
 
     numba.set_num_threads(1)
+    cv2.setNumThreads(1)  # OpenCV's own pool: its idle threads spin after every cvtColor
     _die_with_parent()
 
 
