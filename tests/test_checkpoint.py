@@ -1,11 +1,14 @@
 """Checkpoint folders: atomic, complete, newest-complete resumption, stale temporaries removed."""
 
+import json
+
 import torch
 import pytest
 
 from wnm3d_cli.errors import UserError
 from wnm3d_cli.recipe import load_recipe
-from wnm3d_cli.train.checkpoint import latest_checkpoint, open_checkpoint, prune, save_checkpoint, step_path
+from wnm3d_cli.train.checkpoint import FINAL, latest_checkpoint, open_checkpoint, prune, run_steps, save_checkpoint, step_path
+from wnm3d_cli.train.distributed import Distributed
 
 RECIPE = load_recipe("smoke")
 STATS = {"q01": [0.0, -1.0, -0.5], "q99": [1.0, 1.0, 0.5], "scale": 4.0, "width": 32}
@@ -66,3 +69,24 @@ def test_prune_keeps_the_newest(tmp_path):
         _save(tmp_path, s)
     prune(tmp_path, keep=2)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["step-000003", "step-000004"]
+
+
+def test_the_shared_training_loop_checkpoints_and_resumes_without_repeating_a_log_line(tmp_path):
+    saved, seen = [], []
+
+    def save(path, step):
+        path.mkdir()
+        saved.append((path.name, step))
+
+    def loop(steps):
+        return run_steps(tmp_path, steps, 5, dist=Distributed.single(), every=2, keep=1,
+                         step=lambda i: {"update": i + 1}, save=save, on_record=seen.append, key="update")
+
+    loop(range(0, 3))  # killed after update 3: its line is logged, its checkpoint (at 2) is older
+    assert saved == [("step-000002", 2)]
+    assert [r["update"] for r in seen] == [1, 2, 3]
+    assert loop(range(2, 5)) == tmp_path / FINAL  # resumed from the checkpoint at 2
+    assert saved[1:] == [("step-000004", 4), (FINAL, 5)]
+    lines = [json.loads(line)["update"] for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert lines == [1, 2, 3, 4, 5]
+    assert sorted(p.name for p in tmp_path.iterdir() if p.is_dir()) == [FINAL, "step-000004"]  # pruned to keep=1

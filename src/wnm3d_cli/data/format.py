@@ -25,8 +25,7 @@ from .. import __version__
 from ..errors import UserError
 from ..io import atomic_write_json
 from ..recipe import Recipe, first_difference
-from ..sim.episodes import TRAINING_TASKS_VERSION
-from ..sim.scene import BENCHMARK_VERSION
+from ..sim.scene import BENCHMARK_VERSION, TRAINING_TASKS_VERSION
 
 SCHEMA_VERSION = 1
 KINDS = ("astar", "dagger")

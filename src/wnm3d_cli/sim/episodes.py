@@ -69,7 +69,7 @@ TRAIN_GOAL_GROUP = 6
 # task, the median miss of the target length 0.34 m (0.33), the 4-12 m bins within 10 % of their
 # counts, 12-15 m holding 227 tasks instead of 274 (long targets take what the first goal offers)
 WINDOWS_PER_GOAL = 6
-TRAINING_TASKS_VERSION = 2  # of the sampler below; datasets record it, since a change redraws every task
+# a change to the training-task sampler below redraws every task: bump scene.TRAINING_TASKS_VERSION
 _REDRAWS_PER_GOAL = 4  # coincidence redraws of a training task before it moves on to the next goal
 _GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
 _SPLIT_DIR = "splits"

@@ -20,6 +20,9 @@ from ..errors import UserError
 from .geometry import world_cell, world_to_pixel
 
 BENCHMARK_VERSION = "homes-v1"
+# of the training-task sampler (`sim.episodes.training_task`): datasets record it, since a change
+# redraws every task. Kept here so that reading a dataset's metadata needs no sampler (nor numba)
+TRAINING_TASKS_VERSION = 2
 SCENE_SETS = {"seen": 120, "unseen": 40}
 RESOLUTION_M = 0.05
 WALL_HEIGHT_M = 2.6

@@ -24,6 +24,7 @@ from .. import __version__
 from ..errors import UserError
 from ..io import atomic_dir, canonical_json, remove_stale_temporaries
 from ..recipe import Recipe, first_difference, recipe_from_dict
+from .distributed import Distributed
 
 STEP_DIR = re.compile(r"^step-(\d{6,})$")
 FINAL = "final"
@@ -155,6 +156,60 @@ def resume_run(out: Path, expected: dict[str, Any], restore: Callable[[Checkpoin
         return 0
     restore(latest)
     return latest.step
+
+
+def run_steps(
+    out: Path,
+    steps: range,
+    total: int,
+    *,
+    dist: Distributed,
+    every: int,
+    keep: int,
+    step: Callable[[int], dict[str, Any]],
+    save: Callable[[Path, int], None],
+    on_record: Callable[[dict[str, Any]], None],
+    key: str = "step",
+) -> Path:
+    """The loop `sft` and `grpo` share: `step(i)` for each i of `steps`, its record appended to
+    `metrics.jsonl`, a step checkpoint every `every` (the oldest pruned beyond `keep`), and final/
+    once step `total` is done. `save` runs on every rank (gathering is a collective when sharded).
+
+    The log is first cut back to what the resumed checkpoint had done, so a rerun after a kill
+    neither repeats nor loses a line."""
+    log = out / "metrics.jsonl"
+    if dist.is_main:
+        out.mkdir(parents=True, exist_ok=True)
+        truncate_log(log, steps.start, key)
+    for i in steps:
+        record = step(i)
+        if dist.is_main:
+            with open(log, "a") as fh:
+                fh.write(json.dumps(record, sort_keys=True) + "\n")
+        if (i + 1) % every == 0 and i + 1 < total:
+            save(step_path(out, i + 1), i + 1)
+            if dist.is_main:
+                prune(out, keep)
+        dist.barrier()
+        on_record(record)
+    if steps.stop == total:
+        save(out / FINAL, total)
+    dist.barrier()
+    return out / FINAL
+
+
+def truncate_log(path: Path, step: int, key: str = "step") -> None:
+    """Keep the log lines whose `key` (step or update) is <= `step`: what the resumed checkpoint had done."""
+    if not path.exists():
+        return
+    kept = []
+    for line in path.read_text().splitlines():
+        try:
+            if json.loads(line)[key] <= step:
+                kept.append(line)
+        except (json.JSONDecodeError, KeyError):
+            break
+    path.write_text("".join(line + "\n" for line in kept))
 
 
 def _check_same_run(config: dict[str, Any], expected: dict[str, Any], out: Path) -> None:

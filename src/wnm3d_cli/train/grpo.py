@@ -29,7 +29,6 @@ ranks with gradients averaged as in ``sft``.
 from __future__ import annotations
 
 import hashlib
-import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -50,12 +49,12 @@ from ..recipe import Recipe
 from ..rewards import RewardRecord, load_flow_ridge, score_sample
 from ..rollout.policy import MIN_ROWS, decode_actions, paired_velocity_fns
 from ..sim.scene import Scene, load_scene
-from .checkpoint import FINAL, check_compatible, open_checkpoint, prune, resume_run, save_checkpoint, step_path
+from .checkpoint import FINAL, check_compatible, open_checkpoint, resume_run, run_steps
 from .distributed import Distributed
 from .grpo_objective import StratumRatios, group_advantages, group_spread, ratio_stats, stage3_loss
 from .objective import frame_to_image, frames_to_video, require_embedded_context
 from .parallel import Placement
-from .sft import TrainingDiverged, truncate_log
+from .sft import TrainingDiverged
 
 STREAMS = ("visual", "nav", "stop")
 
@@ -176,18 +175,10 @@ class GrpoTrainer:
         self.optimizer = torch.optim.AdamW(self.params, lr=g.lr, betas=g.betas, eps=g.eps,
                                            weight_decay=g.weight_decay)
 
-    def _restore(self, ckpt) -> None:
-        self.placement.restore(self.model, self.optimizer, ckpt)
-
     def _save(self, path: Path, update: int) -> None:
-        """Called on every rank (gathering is a collective when sharded); the main rank writes."""
-        states = self.placement.gather(self.model, self.optimizer)
-        if states is None:
-            return
-        model_state, optimizer_state = states
-        save_checkpoint(path, model_state=model_state, recipe=self.recipe,
-                        action_stats=self.normalizer.to_dict(), step=update, config=self.run_config,
-                        optimizer_state={"optimizer": optimizer_state}, training_state={"step": update})
+        self.placement.save(path, self.model, self.optimizer, {}, recipe=self.recipe,
+                            action_stats=self.normalizer.to_dict(), step=update, config=self.run_config,
+                            training_state={"step": update})
 
     # ---- one update -------------------------------------------------------------------------
 
@@ -358,29 +349,12 @@ class GrpoTrainer:
 
     def run(self, on_update: Callable[[dict], None] = lambda rec: None) -> Path:
         self.build()
-        start = resume_run(self.s.out, {"recipe_hash": self.recipe.hash, **self.run_config}, self._restore)
-        out = self.s.out
+        start = resume_run(self.s.out, {"recipe_hash": self.recipe.hash, **self.run_config},
+                           lambda ckpt: self.placement.restore(self.model, self.optimizer, ckpt))
         if start < 0:
-            return out / FINAL
-        total = self.recipe.grpo.updates
-        log = out / "metrics.jsonl"
-        if self.dist.is_main:
-            out.mkdir(parents=True, exist_ok=True)
-            truncate_log(log, start, key="update")
-        stop = total if self.s.max_updates is None else min(total, self.s.max_updates)
-        every = self.recipe.grpo.checkpoint_every
-        for u in range(start, stop):
-            record = self.update(u)
-            if self.dist.is_main:
-                with open(log, "a") as fh:
-                    fh.write(json.dumps(record, sort_keys=True) + "\n")
-            if (u + 1) % every == 0 and u + 1 < total:
-                self._save(step_path(out, u + 1), u + 1)
-                if self.dist.is_main:
-                    prune(out, self.s.keep_checkpoints)
-            self.dist.barrier()
-            on_update(record)
-        if stop == total:
-            self._save(out / FINAL, total)
-        self.dist.barrier()
-        return out / FINAL
+            return self.s.out / FINAL
+        g = self.recipe.grpo
+        stop = g.updates if self.s.max_updates is None else min(g.updates, self.s.max_updates)
+        return run_steps(self.s.out, range(start, stop), g.updates, dist=self.dist, every=g.checkpoint_every,
+                         keep=self.s.keep_checkpoints, step=self.update, save=self._save, on_record=on_update,
+                         key="update")

@@ -24,6 +24,7 @@ from torch import nn
 
 from ..errors import UserError
 from ..recipe import ComputeConfig
+from .checkpoint import save_checkpoint
 from .distributed import Distributed
 
 DIT_FORWARD_METHODS = ("prepare", "forward_cached")
@@ -80,6 +81,16 @@ class Placement:
         full = StateDictOptions(full_state_dict=True, cpu_offload=True)
         states = get_model_state_dict(model, options=full), get_optimizer_state_dict(model, optimizer, options=full)
         return states if self.dist.is_main else None
+
+    def save(self, path, model: nn.Module, optimizer: torch.optim.Optimizer, extra_state: dict, **fields) -> None:
+        """A checkpoint of the full weights and optimiser state at `path`, written by the main rank.
+        Every rank must call it (see :meth:`gather`); `extra_state` (a scheduler's) travels in
+        ``optimizer.pt`` beside the optimiser, `fields` are :func:`save_checkpoint`'s."""
+        states = self.gather(model, optimizer)
+        if states is not None:
+            model_state, optimizer_state = states
+            save_checkpoint(path, model_state=model_state, optimizer_state={"optimizer": optimizer_state, **extra_state},
+                            **fields)
 
     def restore(self, model: nn.Module, optimizer: torch.optim.Optimizer, ckpt) -> dict:
         """Load a checkpoint's full weights and optimiser state (re-sharding them under ``fsdp``);

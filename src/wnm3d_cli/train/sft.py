@@ -7,7 +7,6 @@ complete checkpoint replays exactly the batches an uninterrupted run would have 
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from dataclasses import dataclass, field
@@ -24,7 +23,7 @@ from ..data.loader import SampleSpec, TrajectorySamples
 from ..data.normalize import ActionNormalizer
 from ..data.reader import DatasetReader
 from ..models.world_model import WorldActionModel, build_model
-from .checkpoint import FINAL, check_compatible, open_checkpoint, prune, resume_run, save_checkpoint, step_path
+from .checkpoint import FINAL, check_compatible, open_checkpoint, resume_run, run_steps
 from .distributed import Distributed
 from .objective import require_embedded_context, world_action_objective
 from .parallel import Placement
@@ -137,7 +136,8 @@ class SftTrainer:
             self._load_frozen()
         self.model = self.placement.place(self.model.train())
         sft = recipe.sft
-        self.optimizer = torch.optim.AdamW(self.model.trainable_parameters(), lr=sft.lr, betas=sft.betas,
+        self.params = self.model.trainable_parameters()
+        self.optimizer = torch.optim.AdamW(self.params, lr=sft.lr, betas=sft.betas,
                                            eps=sft.eps, weight_decay=sft.weight_decay)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, cosine_lambda(self.total_steps, sft.warmup_ratio))
 
@@ -159,21 +159,10 @@ class SftTrainer:
         self.scheduler.load_state_dict(self.placement.restore(self.model, self.optimizer, ckpt)["scheduler"])
 
     def _save(self, path: Path, step: int) -> None:
-        """Called on every rank (gathering is a collective when sharded); the main rank writes."""
-        states = self.placement.gather(self.model, self.optimizer)
-        if states is None:
-            return
-        model_state, optimizer_state = states
-        save_checkpoint(
-            path,
-            model_state=model_state,
-            recipe=self.recipe,
-            action_stats=self.normalizer.to_dict(),
-            step=step,
-            config=self.run_config,
-            optimizer_state={"optimizer": optimizer_state, "scheduler": self.scheduler.state_dict()},
-            training_state={"step": step, "epoch": step // self.steps_per_epoch},
-        )
+        self.placement.save(path, self.model, self.optimizer, {"scheduler": self.scheduler.state_dict()},
+                            recipe=self.recipe, action_stats=self.normalizer.to_dict(), step=step,
+                            config=self.run_config,
+                            training_state={"step": step, "epoch": step // self.steps_per_epoch})
 
     def _batch(self, step: int) -> tuple[dict, list[int]]:
         epoch, position = divmod(step, self.steps_per_epoch)
@@ -187,59 +176,30 @@ class SftTrainer:
     def run(self, on_step: Callable[[dict], None] = lambda rec: None) -> Path:
         self.build()
         start = resume_run(self.s.out, {"recipe_hash": self.recipe.hash, **self.run_config}, self._restore)
-        out = self.s.out
         if start < 0:
-            return out / FINAL
-        log = out / "metrics.jsonl"
-        if self.dist.is_main:
-            out.mkdir(parents=True, exist_ok=True)
-            truncate_log(log, start)
-        every = self.recipe.sft.checkpoint_every
+            return self.s.out / FINAL
         stop = self.total_steps if self.s.max_steps is None else min(self.total_steps, self.s.max_steps)
-        params = self.model.trainable_parameters()
-        for step in range(start, stop):
-            tic = time.perf_counter()
-            batch, ids = self._batch(step)
-            with self.placement.autocast():
-                loss, terms = world_action_objective(self.model, self.placement.to_device(batch),
-                                                     seed=self.recipe.sft.seed, step=step, sample_ids=ids)
-            if not torch.isfinite(loss):
-                raise TrainingDiverged(f"non-finite loss {float(loss)} at step {step}; the last good checkpoint "
-                                       f"in {out} is intact")
-            self.optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            self.placement.sync_gradients(params)
-            grad_norm = torch.nn.utils.clip_grad_norm_(params, self.recipe.sft.grad_clip)
-            lr = self.scheduler.get_last_lr()[0]
-            self.optimizer.step()
-            self.scheduler.step()
-            record = {"step": step + 1, "epoch": step // self.steps_per_epoch, "loss": self.dist.mean(float(loss.detach())),
-                      **{k: self.dist.mean(v) for k, v in terms.items()}, "lr": lr, "grad_norm": float(grad_norm),
-                      "samples_per_s": self.batch / max(time.perf_counter() - tic, 1e-9)}
-            if self.dist.is_main:
-                with open(log, "a") as fh:
-                    fh.write(json.dumps(record, sort_keys=True) + "\n")
-            if (step + 1) % every == 0 and step + 1 < self.total_steps:
-                self._save(step_path(out, step + 1), step + 1)
-                if self.dist.is_main:
-                    prune(out, self.s.keep_checkpoints)
-            self.dist.barrier()
-            on_step(record)
-        if stop == self.total_steps:
-            self._save(out / FINAL, self.total_steps)
-        self.dist.barrier()
-        return out / FINAL
+        return run_steps(self.s.out, range(start, stop), self.total_steps, dist=self.dist,
+                         every=self.recipe.sft.checkpoint_every, keep=self.s.keep_checkpoints,
+                         step=self._step, save=self._save, on_record=on_step)
 
-
-def truncate_log(path: Path, step: int, key: str = "step") -> None:
-    """Keep the log lines whose `key` (step or update) is <= `step`: what the resumed checkpoint had done."""
-    if not path.exists():
-        return
-    kept = []
-    for line in path.read_text().splitlines():
-        try:
-            if json.loads(line)[key] <= step:
-                kept.append(line)
-        except (json.JSONDecodeError, KeyError):
-            break
-    path.write_text("".join(line + "\n" for line in kept))
+    def _step(self, step: int) -> dict:
+        """One optimiser step; its metrics record."""
+        tic = time.perf_counter()
+        batch, ids = self._batch(step)
+        with self.placement.autocast():
+            loss, terms = world_action_objective(self.model, self.placement.to_device(batch),
+                                                 seed=self.recipe.sft.seed, step=step, sample_ids=ids)
+        if not torch.isfinite(loss):
+            raise TrainingDiverged(f"non-finite loss {float(loss)} at step {step}; the last good checkpoint "
+                                   f"in {self.s.out} is intact")
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.placement.sync_gradients(self.params)
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.params, self.recipe.sft.grad_clip)
+        lr = self.scheduler.get_last_lr()[0]
+        self.optimizer.step()
+        self.scheduler.step()
+        return {"step": step + 1, "epoch": step // self.steps_per_epoch, "loss": self.dist.mean(float(loss.detach())),
+                **{k: self.dist.mean(v) for k, v in terms.items()}, "lr": lr, "grad_norm": float(grad_norm),
+                "samples_per_s": self.batch / max(time.perf_counter() - tic, 1e-9)}
