@@ -312,13 +312,9 @@ class GrpoTrainer:
             if not torch.isfinite(loss):
                 raise TrainingDiverged(f"non-finite Stage-III loss at update {update}, stratum {k}; the last good "
                                        f"checkpoint in {self.s.out} is intact")
-            self.optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            self.placement.sync_gradients(self.params)
-            grad_norm = torch.nn.utils.clip_grad_norm_(self.params, g.grad_clip)
-            self.optimizer.step()
+            grad_norm = self.placement.apply_gradients(loss, self.params, self.optimizer, g.grad_clip)
             for key, value in {"loss": float(loss.detach()), **terms, **ratio_stats(ratios, g),
-                               "grad_norm": float(grad_norm)}.items():
+                               "grad_norm": grad_norm}.items():
                 logs.setdefault(key, []).append(value)
         record = {"update": update + 1, "taus": taus, "lr": g.lr, **{k: float(np.mean(v)) for k, v in logs.items()}}
         record.update(self._diagnostics(scores))

@@ -67,6 +67,16 @@ class Placement:
         if not self.sharded:
             self.dist.sync_gradients(params)
 
+    def apply_gradients(self, loss: torch.Tensor, params, optimizer: torch.optim.Optimizer, max_norm: float) -> float:
+        """One optimiser step on `loss`: backward, gradients averaged over ranks, clipped to `max_norm`;
+        returns the gradient norm before clipping."""
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.sync_gradients(params)
+        grad_norm = torch.nn.utils.clip_grad_norm_(params, max_norm)
+        optimizer.step()
+        return float(grad_norm)
+
     # ---- checkpoints ----------------------------------------------------------------------------
 
     def gather(self, model: nn.Module, optimizer: torch.optim.Optimizer) -> tuple[dict, dict] | None:

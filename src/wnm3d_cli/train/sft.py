@@ -193,13 +193,9 @@ class SftTrainer:
         if not torch.isfinite(loss):
             raise TrainingDiverged(f"non-finite loss {float(loss)} at step {step}; the last good checkpoint "
                                    f"in {self.s.out} is intact")
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        self.placement.sync_gradients(self.params)
-        grad_norm = torch.nn.utils.clip_grad_norm_(self.params, self.recipe.sft.grad_clip)
         lr = self.scheduler.get_last_lr()[0]
-        self.optimizer.step()
+        grad_norm = self.placement.apply_gradients(loss, self.params, self.optimizer, self.recipe.sft.grad_clip)
         self.scheduler.step()
         return {"step": step + 1, "epoch": step // self.steps_per_epoch, "loss": self.dist.mean(float(loss.detach())),
-                **{k: self.dist.mean(v) for k, v in terms.items()}, "lr": lr, "grad_norm": float(grad_norm),
+                **{k: self.dist.mean(v) for k, v in terms.items()}, "lr": lr, "grad_norm": grad_norm,
                 "samples_per_s": self.batch / max(time.perf_counter() - tic, 1e-9)}
