@@ -78,15 +78,17 @@ def test_the_shared_training_loop_checkpoints_and_resumes_without_repeating_a_lo
         path.mkdir()
         saved.append((path.name, step))
 
-    def loop(steps):
-        return run_steps(tmp_path, steps, 5, dist=Distributed.single(), every=2, keep=1,
+    def loop(start, limit=None):
+        return run_steps(tmp_path, start, 5, limit=limit, dist=Distributed.single(), every=2, keep=1,
                          step=lambda i: {"update": i + 1}, save=save, on_record=seen.append, key="update")
 
-    loop(range(0, 3))  # killed after update 3: its line is logged, its checkpoint (at 2) is older
+    loop(0, limit=3)  # killed after update 3: its line is logged, its checkpoint (at 2) is older
     assert saved == [("step-000002", 2)]
     assert [r["update"] for r in seen] == [1, 2, 3]
-    assert loop(range(2, 5)) == tmp_path / FINAL  # resumed from the checkpoint at 2
+    assert loop(2) == tmp_path / FINAL  # resumed from the checkpoint at 2
     assert saved[1:] == [("step-000004", 4), (FINAL, 5)]
     lines = [json.loads(line)["update"] for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert lines == [1, 2, 3, 4, 5]
     assert sorted(p.name for p in tmp_path.iterdir() if p.is_dir()) == [FINAL, "step-000004"]  # pruned to keep=1
+    before = (len(seen), len(saved))
+    assert loop(-1) == tmp_path / FINAL and (len(seen), len(saved)) == before  # a finished run does nothing

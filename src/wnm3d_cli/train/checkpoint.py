@@ -160,9 +160,10 @@ def resume_run(out: Path, expected: dict[str, Any], restore: Callable[[Checkpoin
 
 def run_steps(
     out: Path,
-    steps: range,
+    start: int,
     total: int,
     *,
+    limit: int | None,
     dist: Distributed,
     every: int,
     keep: int,
@@ -171,12 +172,16 @@ def run_steps(
     on_record: Callable[[dict[str, Any]], None],
     key: str = "step",
 ) -> Path:
-    """The loop `sft` and `grpo` share: `step(i)` for each i of `steps`, its record appended to
+    """The loop `sft` and `grpo` share: `step(i)` for i from `start` (what :func:`resume_run`
+    returned; -1, a finished run, does nothing) up to `total` or `limit`, its record appended to
     `metrics.jsonl`, a step checkpoint every `every` (the oldest pruned beyond `keep`), and final/
     once step `total` is done. `save` runs on every rank (gathering is a collective when sharded).
 
     The log is first cut back to what the resumed checkpoint had done, so a rerun after a kill
     neither repeats nor loses a line."""
+    if start < 0:
+        return out / FINAL
+    steps = range(start, total if limit is None else min(total, limit))
     log = out / "metrics.jsonl"
     if dist.is_main:
         out.mkdir(parents=True, exist_ok=True)

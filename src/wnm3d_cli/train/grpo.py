@@ -49,7 +49,7 @@ from ..recipe import Recipe
 from ..rewards import RewardRecord, load_flow_ridge, score_sample
 from ..rollout.policy import MIN_ROWS, decode_actions, paired_velocity_fns
 from ..sim.scene import Scene, load_scene
-from .checkpoint import FINAL, check_compatible, open_checkpoint, resume_run, run_steps
+from .checkpoint import check_compatible, open_checkpoint, resume_run, run_steps
 from .distributed import Distributed
 from .grpo_objective import StratumRatios, group_advantages, group_spread, ratio_stats, stage3_loss
 from .objective import frame_to_image, frames_to_video, require_embedded_context
@@ -347,10 +347,7 @@ class GrpoTrainer:
         self.build()
         start = resume_run(self.s.out, {"recipe_hash": self.recipe.hash, **self.run_config},
                            lambda ckpt: self.placement.restore(self.model, self.optimizer, ckpt))
-        if start < 0:
-            return self.s.out / FINAL
         g = self.recipe.grpo
-        stop = g.updates if self.s.max_updates is None else min(g.updates, self.s.max_updates)
-        return run_steps(self.s.out, range(start, stop), g.updates, dist=self.dist, every=g.checkpoint_every,
+        return run_steps(self.s.out, start, g.updates, limit=self.s.max_updates, dist=self.dist, every=g.checkpoint_every,
                          keep=self.s.keep_checkpoints, step=self.update, save=self._save, on_record=on_update,
                          key="update")

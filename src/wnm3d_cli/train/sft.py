@@ -23,7 +23,7 @@ from ..data.loader import SampleSpec, TrajectorySamples
 from ..data.normalize import ActionNormalizer
 from ..data.reader import DatasetReader
 from ..models.world_model import WorldActionModel, build_model
-from .checkpoint import FINAL, check_compatible, open_checkpoint, resume_run, run_steps
+from .checkpoint import check_compatible, open_checkpoint, resume_run, run_steps
 from .distributed import Distributed
 from .objective import require_embedded_context, world_action_objective
 from .parallel import Placement
@@ -176,10 +176,7 @@ class SftTrainer:
     def run(self, on_step: Callable[[dict], None] = lambda rec: None) -> Path:
         self.build()
         start = resume_run(self.s.out, {"recipe_hash": self.recipe.hash, **self.run_config}, self._restore)
-        if start < 0:
-            return self.s.out / FINAL
-        stop = self.total_steps if self.s.max_steps is None else min(self.total_steps, self.s.max_steps)
-        return run_steps(self.s.out, range(start, stop), self.total_steps, dist=self.dist,
+        return run_steps(self.s.out, start, self.total_steps, limit=self.s.max_steps, dist=self.dist,
                          every=self.recipe.sft.checkpoint_every, keep=self.s.keep_checkpoints,
                          step=self._step, save=self._save, on_record=on_step)
 
