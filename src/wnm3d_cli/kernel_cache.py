@@ -23,6 +23,8 @@ import shutil
 import time
 from pathlib import Path
 
+import numba
+
 PACKAGE = Path(__file__).resolve().parent
 KERNEL_SCOPE = ("sim", "expert", "data/images.py")  # folders and files, relative to the package
 KEEP = 3  # digests kept besides the current one, beyond which those unused for a day are removed
@@ -57,28 +59,31 @@ def _base(root: Path) -> Path:
             return local
     except OSError:
         pass
-    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "wnm3d" / "numba"
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path("~/.cache").expanduser()) / "wnm3d" / "numba"
 
 
 def _prune(base: Path, current: Path) -> None:
-    others = sorted((p for p in base.iterdir() if p.is_dir() and p != current), key=lambda p: p.stat().st_mtime,
-                    reverse=True)
-    for old in others[KEEP:]:
-        if time.time() - old.stat().st_mtime > _STALE_S:
+    """Remove digests unused for a day beyond the KEEP most recently used (another process may race us)."""
+    try:
+        used = sorted(((p.stat().st_mtime, p) for p in base.iterdir() if p.is_dir() and p != current), reverse=True)
+    except OSError:
+        return
+    for mtime, old in used[KEEP:]:
+        if time.time() - mtime > _STALE_S:
             shutil.rmtree(old, ignore_errors=True)
 
 
-def use_source_keyed_cache(root: Path = PACKAGE, scope: tuple[str, ...] = KERNEL_SCOPE) -> Path:
-    """Point numba's cache at the folder of the current sources; call before any kernel is defined."""
-    import numba
+def use_source_keyed_cache(root: Path = PACKAGE, scope: tuple[str, ...] = KERNEL_SCOPE) -> Path | None:
+    """Point numba's cache at the folder of the current sources; call before any kernel is defined.
 
-    base = _base(root)
-    folder = base / source_digest(root, scope)
+    Returns the folder, or None where none can be written (numba then keeps its own locations)."""
     try:
+        base = _base(root)
+        folder = base / source_digest(root, scope)
         folder.mkdir(parents=True, exist_ok=True)
         os.utime(folder)  # marks the digest in use, for pruning
-        _prune(base, folder)
-    except OSError:
-        pass  # numba falls back to its own locations if this one cannot be written
+    except (OSError, RuntimeError):  # RuntimeError: no home folder to expand
+        return None
     numba.config.CACHE_DIR = str(folder)
+    _prune(base, folder)
     return folder
