@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import ast
 import os
+import re
 import subprocess
 import sys
 import time
@@ -14,6 +15,7 @@ import numba
 from wnm3d_cli import kernel_cache
 from wnm3d_cli.kernel_cache import KERNEL_SCOPE, PACKAGE, source_digest, use_source_keyed_cache
 
+_KERNEL = re.compile(r"^\s*@(numba\.)?(njit|jit|vectorize|guvectorize|cfunc)\b", re.MULTILINE)
 _INIT = "from pathlib import Path\nfrom wnm3d_cli.kernel_cache import use_source_keyed_cache\n" \
         "use_source_keyed_cache(Path(__file__).parent, ('k',))\n"
 _CALLEE = "from numba import njit\n\n@njit(cache=True)\ndef g():\n    return {value}\n"
@@ -97,7 +99,7 @@ def _package_imports(path: Path) -> set[Path]:
 
 def test_every_kernel_and_what_it_imports_lies_in_the_digest():
     in_scope = set(kernel_cache.scope_files())
-    kernels = [p for p in PACKAGE.rglob("*.py") if "@njit" in p.read_text()]
+    kernels = [p for p in PACKAGE.rglob("*.py") if _KERNEL.search(p.read_text())]
     assert kernels, "no numba kernels found: the scan is broken"
     seen: set[Path] = set()
     todo = list(kernels)

@@ -10,9 +10,10 @@ again, ~15 s for collection's kernels) and a checkout that returns to earlier so
 cache again.
 
 The digest covers `KERNEL_SCOPE` -- the modules that define kernels and those they import -- and
-the top-level modules, so that editing a command, a trainer or the dataset loader does not cost
-a recompile. tests/test_kernel_cache.py
-checks that every kernel module and everything it imports from the package lie in that scope.
+the top-level modules, so that editing a command, a trainer or the dataset loader does not cost a
+recompile; tests/test_kernel_cache.py checks that every kernel module and everything it imports
+from the package lie in that scope. numba's cache folder is a process-wide setting: kernels of
+other packages compiled in the same process are cached there too.
 """
 
 from __future__ import annotations
