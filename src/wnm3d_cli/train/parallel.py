@@ -62,17 +62,13 @@ class Placement:
     def to_device(self, batch: dict) -> dict:
         return {k: v.to(self.device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
 
-    def sync_gradients(self, params) -> None:
-        """Average gradients over ranks: FSDP2 reduce-scatters them itself; replicas all-reduce."""
-        if not self.sharded:
-            self.dist.sync_gradients(params)
-
     def apply_gradients(self, loss: torch.Tensor, params, optimizer: torch.optim.Optimizer, max_norm: float) -> float:
-        """One optimiser step on `loss`: backward, gradients averaged over ranks, clipped to `max_norm`;
-        returns the gradient norm before clipping."""
+        """One optimiser step on `loss`: backward, gradients averaged over ranks (FSDP2 reduce-scatters
+        them itself, replicas all-reduce), clipped to `max_norm`; returns the gradient norm before clipping."""
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        self.sync_gradients(params)
+        if not self.sharded:
+            self.dist.sync_gradients(params)
         grad_norm = torch.nn.utils.clip_grad_norm_(params, max_norm)
         optimizer.step()
         return float(grad_norm)
