@@ -171,6 +171,8 @@ def test_batch_encoders_give_the_reference_bytes():
     for fmt in ("jpeg", "png"):
         batch = encode_rgb_batch(frames, fmt, 95)
         assert batch == [encode_rgb(f, fmt, 95) for f in frames]
+        bgr_memory = np.ascontiguousarray(frames[..., ::-1])  # FrameBuffers' layout: an RGB view of BGR memory
+        assert encode_rgb_batch(bgr_memory[..., ::-1], fmt, 95) == batch
     assert np.array_equal(decode_rgb(encode_rgb_batch(frames, "png")[1]), frames[1])
 
 

@@ -87,6 +87,38 @@ def test_astar_matches_brute_force_dijkstra():
     assert checked > 30
 
 
+def test_astar_leaves_its_scratch_reset_between_maps_of_any_size():
+    from concurrent.futures import ThreadPoolExecutor
+
+    from wnm3d_cli.expert.astar import _SCRATCH
+
+    rng = np.random.default_rng(11)
+    cases = []
+    for shape in [(40, 60), (9, 7), (40, 60), (30, 90), (9, 7)]:  # shrink, grow past the largest, repeat
+        grid = rng.random(shape) < 0.25
+        free = np.argwhere(~grid)
+        s, g = (tuple(int(v) for v in free[i]) for i in rng.choice(len(free), 2, replace=False))
+        cases.append((grid, s, g))
+
+    def searches():  # in a fresh thread: the scratch is per thread and starts empty there
+        first = [astar(grid, *s, *g) for grid, s, g in cases]
+        for _ in range(2):  # again, in another order: each answer is what a fresh search gives
+            for (grid, s, g), (path, cost) in reversed(list(zip(cases, first))):
+                again, again_cost = astar(grid, *s, *g)
+                assert np.array_equal(again, path) and (again_cost == cost or math.isinf(cost))
+                assert cost == pytest.approx(brute_dijkstra(grid, s, g), abs=1e-9) or math.isinf(cost)
+                assert np.isinf(_SCRATCH.g).all() and (_SCRATCH.parent == -1).all() and not _SCRATCH.closed.any()
+        walled = np.zeros((6, 6), dtype=bool)
+        walled[:, 3] = True  # an unreachable goal still resets what the search touched
+        path, cost = astar(walled, 0, 0, 0, 5)
+        assert len(path) == 0 and math.isinf(cost)
+        assert np.isinf(_SCRATCH.g).all() and not _SCRATCH.closed.any()
+        return _SCRATCH.size
+
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        assert pool.submit(searches).result() == 30 * 90  # grown once to the largest map
+
+
 def test_unreachable_tasks_name_their_reason():
     occ = room(40, 60)
     occ[:, 30] = True  # a full wall: two sealed rooms

@@ -141,3 +141,18 @@ def test_rooms_of_the_same_kind_are_told_apart_by_a_landmark():
 def test_empty_route_is_rejected():
     with pytest.raises(ValueError):
         describe_route(_scene(), np.zeros((0, 2)))
+
+
+def test_table_draws_replay_generator_choice_exactly():
+    from wnm3d_cli.sim.draws import choice_table, draw
+
+    rng = np.random.default_rng(0)
+    for p in [(0.25, 0.5, 0.25), tuple(rng.uniform(0.0, 6.0, 997) / 1000.0), (0.0, 1.0, 0.0), (1.0,)]:
+        p = np.asarray(p) / np.sum(p)
+        table = choice_table(p)
+        ours, theirs = np.random.default_rng(7), np.random.default_rng(7)
+        assert [draw(ours, table) for _ in range(3000)] == [int(theirs.choice(len(p), p=p)) for _ in range(3000)]
+        assert ours.random() == theirs.random()  # the same state afterwards: one draw per call
+    with pytest.raises(ValueError):
+        choice_table(np.ones(2)).__setitem__(0, 0.5)  # read-only: shared by every draw of a scene
+

@@ -208,6 +208,7 @@ def test_reused_frame_buffers_give_the_same_frames_and_grow_when_needed():
     np.testing.assert_array_equal(first.rgb, Renderer(scene, CAM).render(short).rgb)
     again = Renderer(scene, CAM).render(short[:1], buffers)
     assert np.shares_memory(first.rgb, again.rgb)  # the same memory: no fresh pages per call
+    assert first.rgb[..., ::-1].flags.c_contiguous  # BGR memory, what the JPEG encoder takes as it is
     grown = Renderer(scene, CAM).render(longer, buffers)
     fresh = Renderer(scene, CAM).render(longer)
     np.testing.assert_array_equal(grown.rgb, fresh.rgb)

@@ -5,8 +5,9 @@ Depth is stored raw (H*W*2 bytes, compressed by the shard's zstd) rather than as
 (``numpy.frombuffer(b, "<u2").reshape(H, W) / 1000``).
 
 Encoding runs once per collected frame, beside a renderer that costs ~150 us per 64x128 frame,
-so the batch paths avoid every avoidable pass: the RGB->BGR swap is one `cv2.cvtColor` over the
-whole batch (a reversed-stride numpy copy costs as much as the JPEG encode), and depth goes
+so the batch paths avoid every avoidable pass: frames rendered into `FrameBuffers` already sit in
+BGR memory and are encoded as they are; other batches get one `cv2.cvtColor` over the whole batch
+(a reversed-stride numpy copy costs as much as the JPEG encode); and depth goes
 through one compiled float32 pass instead of `nan_to_num` + `round` + `clip` temporaries. Both give
 exactly the bytes of the reference formulas (a reversed-channel copy; the numpy depth expression).
 """
@@ -56,7 +57,9 @@ def encode_rgb_batch(rgb: np.ndarray, fmt: str, quality: int = 95) -> list[bytes
     n, h, w, _ = rgb.shape
     if n == 0:
         return []
-    if rgb.dtype == np.uint8 and h * n <= 32767:  # cvtColor swaps channels exactly; 2-D images only
+    if rgb.dtype == np.uint8 and rgb[..., ::-1].flags.c_contiguous:  # a view of BGR memory (FrameBuffers)
+        bgr = rgb[..., ::-1]
+    elif rgb.dtype == np.uint8 and h * n <= 32767:  # cvtColor swaps channels exactly; 2-D images only
         bgr = cv2.cvtColor(np.ascontiguousarray(rgb).reshape(n * h, w, 3), cv2.COLOR_RGB2BGR).reshape(n, h, w, 3)
     else:
         bgr = np.ascontiguousarray(rgb[..., ::-1])

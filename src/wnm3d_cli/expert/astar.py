@@ -9,6 +9,8 @@ fewer cells on open floors without changing optimality.
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 from numba import njit
 
@@ -101,24 +103,48 @@ def _octile(r, c, gr, gc):
     return (SQRT2 - 1.0) * min(dr, dc) + max(dr, dc)
 
 
-@njit(cache=True, nogil=True)
+class _Scratch(threading.local):
+    """Per-thread search arrays, kept between calls at the size of the largest map seen.
+
+    A search touches a few thousand of a map's ~50 k cells; fresh full-size arrays cost their
+    fill and page faults on every call (a large share of an A* call in a collection worker), so
+    the kernel resets just the cells it touched before it returns."""
+
+    size = 0
+
+    def take(self, n: int):
+        if self.size < n:
+            self.g = np.full(n, np.inf)
+            self.parent = np.full(n, -1, dtype=np.int64)
+            self.closed = np.zeros(n, dtype=np.bool_)
+            self.touched = np.empty(n, dtype=np.int64)
+            self.keys = np.empty(8 * n + 8)
+            self.vals = np.empty(8 * n + 8, dtype=np.int64)
+            self.size = n
+        return self.g, self.parent, self.closed, self.touched, self.keys, self.vals
+
+
+_SCRATCH = _Scratch()
+
+
 def astar(grid, sr, sc, gr, gc):
     """Shortest 8-connected path of cells from (sr, sc) to (gr, gc) as (K, 2) rows/cols.
 
     Returns (path, cost); an empty path and cost inf when the goal cannot be reached. Both end
     cells must be free (the caller checks and names which one is blocked).
     """
+    return _astar(grid, int(sr), int(sc), int(gr), int(gc), *_SCRATCH.take(grid.size))
+
+
+@njit(cache=True, nogil=True)
+def _astar(grid, sr, sc, gr, gc, g, parent, closed, touched, keys, vals):
+    """`astar` on scratch arrays that arrive reset (g inf, parent -1, closed False) and leave reset."""
     rows, cols = grid.shape
-    n = rows * cols
-    g = np.full(n, np.inf)
-    parent = np.full(n, -1, dtype=np.int64)
-    closed = np.zeros(n, dtype=np.bool_)
-    cap = 8 * n + 8
-    keys = np.empty(cap)
-    vals = np.empty(cap, dtype=np.int64)
     start = sr * cols + sc
     goal = gr * cols + gc
     g[start] = 0.0
+    touched[0] = start
+    count = 1
     tie = 1e-9
     size = heap_push(keys, vals, 0, _octile(sr, sc, gr, gc), start)
     while size > 0:
@@ -139,20 +165,31 @@ def astar(grid, sr, sc, gr, gc):
                 continue
             cand = g[u] + (1.0 if k < 4 else SQRT2)
             if cand < g[v]:
+                if g[v] == np.inf:
+                    touched[count] = v
+                    count += 1
                 g[v] = cand
                 parent[v] = u
                 size = heap_push(keys, vals, size, cand + _octile(ur + DR[k], uc + DC[k], gr, gc) - tie * cand, v)
-    if not closed[goal]:
-        return np.empty((0, 2), dtype=np.int64), np.inf
-    count = 1
-    v = goal
-    while v != start:
-        v = parent[v]
-        count += 1
-    path = np.empty((count, 2), dtype=np.int64)
-    v = goal
-    for i in range(count - 1, -1, -1):
-        path[i, 0] = v // cols
-        path[i, 1] = v - (v // cols) * cols
-        v = parent[v]
-    return path, g[goal]
+    cost = g[goal]
+    if closed[goal]:
+        steps = 1
+        v = goal
+        while v != start:
+            v = parent[v]
+            steps += 1
+        path = np.empty((steps, 2), dtype=np.int64)
+        v = goal
+        for i in range(steps - 1, -1, -1):
+            path[i, 0] = v // cols
+            path[i, 1] = v - (v // cols) * cols
+            v = parent[v]
+    else:
+        path = np.empty((0, 2), dtype=np.int64)
+        cost = np.inf
+    for i in range(count):
+        v = touched[i]
+        g[v] = np.inf
+        parent[v] = -1
+        closed[v] = False
+    return path, cost

@@ -44,6 +44,7 @@ from scipy import ndimage
 
 from ..errors import UserError
 from ..recipe import ExpertConfig
+from .draws import choice_table, draw
 from .geometry import pixel_to_world
 from .instructions import generate_instruction
 from .scene import AGENT_DILATION_PX, BENCHMARK_VERSION, Scene, load_scene, scene_ids
@@ -165,14 +166,21 @@ def target_length(index: int) -> float:
 
 @functools.lru_cache(maxsize=256)
 def _candidates(scene_id: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Free cells (rows, cols) of the execution map inside rooms, and their goal-sampling weight."""
+    """Free cells (rows, cols) of the execution map inside rooms, their world centres, and the
+    goal-sampling table of their weights (`draws.choice_table`)."""
     scene = load_scene(scene_id)
     free = ~scene.dilated_occupancy(AGENT_DILATION_PX) & (scene.room_map >= 0)
     rc = np.argwhere(free)
     near = ndimage.distance_transform_edt(scene.landmark_map < 0) * scene.resolution <= GOAL_LANDMARK_M
     weight = np.where(near[rc[:, 0], rc[:, 1]], LANDMARK_PREFERENCE, 1.0)
     xy = pixel_to_world(rc, scene.resolution)
-    return rc, xy, weight
+    return rc, xy, choice_table(weight / weight.sum())
+
+
+def _draw_goal(scene_id: str, rng: np.random.Generator) -> tuple:
+    """A goal cell centre, by landmark-preferring weights."""
+    _, xy, goal_table = _candidates(scene_id)
+    return _round_pose(xy[draw(rng, goal_table)])
 
 
 def _round_pose(xy, yaw=None):
@@ -186,13 +194,12 @@ def sample_episode(scene_id: str, split: str, episode_id: str, namespace: str, i
                    attempt: int = 0) -> Episode:
     """The episode of a (namespace, index) seed in `scene_id`; deterministic, independent of order."""
     scene = load_scene(scene_id)
-    rc, xy, weight = _candidates(scene_id)
     target = target_length(index)
     rng = np.random.default_rng(_seed(namespace, index, attempt))
     for trial in range(ATTEMPTS):
         # the goal first (preferring cells by a landmark), then a start at the target distance from it:
         # one geodesic sweep per trial, and it is the very field the metrics measure NE and SPL with
-        goal = _round_pose(xy[int(rng.choice(len(xy), p=weight / weight.sum()))])
+        goal = _draw_goal(scene_id, rng)
         episode = _try_start(scene, split, episode_id, goal, target, _window(trial), rng)
         if episode is not None:
             return episode
@@ -454,11 +461,8 @@ class _GoalSequence:
 
     def get(self, k: int) -> tuple:
         with self._lock:
-            if len(self._goals) <= k:
-                _, xy, weight = _candidates(self.scene_id)
-                p = weight / weight.sum()
-                while len(self._goals) <= k:
-                    self._goals.append(_round_pose(xy[int(self._rng.choice(len(xy), p=p))]))
+            while len(self._goals) <= k:
+                self._goals.append(_draw_goal(self.scene_id, self._rng))
             return self._goals[k]
 
 

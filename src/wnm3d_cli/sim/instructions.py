@@ -14,6 +14,7 @@ from typing import Literal, Sequence
 
 import numpy as np
 
+from .draws import choice_table, draw
 from .geometry import wrap_angle
 from .scene import Scene
 
@@ -101,21 +102,27 @@ def _rect_distances(xy: np.ndarray, bounds: np.ndarray) -> np.ndarray:
     return np.hypot(dx, dy)
 
 
+def _tangent(samples: np.ndarray, k: int) -> np.ndarray:
+    """`np.gradient(samples, axis=0)[k]`, for the few samples that need it: central inside, one-sided at the ends."""
+    if k == 0:
+        return samples[1] - samples[0]
+    if k == len(samples) - 1:
+        return samples[k] - samples[k - 1]
+    return (samples[k + 1] - samples[k - 1]) / 2.0
+
+
 def _room_runs(scene: Scene, samples: np.ndarray) -> list[tuple[int, int, int]]:
     """(room, first sample, last sample) runs along the route, short visits folded away."""
     rooms = scene.rooms_at(samples)
-    for i in range(1, len(rooms)):  # walls/outside cells (should not occur on a valid route) keep the last room
-        if rooms[i] < 0:
-            rooms[i] = rooms[i - 1]
+    # walls/outside cells (should not occur on a valid route) keep the last room before them
+    last_valid = np.maximum.accumulate(np.where(rooms >= 0, np.arange(len(rooms)), 0))
+    rooms = rooms[last_valid]
     if rooms[0] < 0:
         valid = rooms[rooms >= 0]
         rooms[rooms < 0] = valid[0] if len(valid) else -1
-    runs: list[list[int]] = []
-    for i, r in enumerate(rooms):
-        if runs and runs[-1][0] == r:
-            runs[-1][2] = i
-        else:
-            runs.append([int(r), i, i])
+    changes = (np.flatnonzero(rooms[1:] != rooms[:-1]) + 1).tolist()
+    firsts, lasts = [0, *changes], [c - 1 for c in changes] + [len(rooms) - 1]
+    runs = [[int(rooms[a]), a, b] for a, b in zip(firsts, lasts)]
     min_len = max(int(round(MIN_ROOM_RUN_M / SAMPLE_M)), 1)
     changed = True
     while changed and len(runs) > 1:
@@ -206,15 +213,13 @@ def describe_route(scene: Scene, route, start_yaw: float | None = None) -> list[
         relation = "front" if np.hypot(*last_dir) > 1e-6 and np.degrees(rel) <= FRONT_DEG else "next"
 
     passes = []
-    tangents = np.gradient(samples, axis=0)
     along = _rect_distances(samples, bounds)
-    for lm, dist in zip(landmarks, along):
+    for lm, dist, k in zip(landmarks, along, along.argmin(axis=1).tolist()):
         if lm.index == stop_lm:
             continue
-        k = int(np.argmin(dist))
         if dist[k] >= PASS_DIST_M or arc[k] < 0.5 or arc[k] > total - 0.8:
             continue
-        t = tangents[k]
+        t = _tangent(samples, k)
         v = np.asarray(lm.centre) - samples[k]
         side = "left" if t[0] * v[1] - t[1] * v[0] > 0 else "right"
         passes.append((float(dist[k]), float(arc[k]), lm.index, side))
@@ -265,7 +270,7 @@ _STOP_HERE = ["stop after about {m} {unit}", "wait there, about {m} {unit} from 
 _STOP_ROOM = ["stop in {room}", "wait in {room}", "stop once you are in {room}"]
 _WALK = ["walk forward about {m} {unit}", "go straight ahead for about {m} {unit}", "head forward roughly {m} {unit}"]
 _LAST_JOIN = [" and ", ", then "]
-_SENTENCE_SIZES = (0.25, 0.5, 0.25)
+_SENTENCE_SIZES = choice_table((0.25, 0.5, 0.25))  # 1, 2 or 3 clauses per sentence
 
 
 def _pick(rng: np.random.Generator, options: Sequence[str]) -> str:
@@ -311,7 +316,7 @@ def render_instruction(scene: Scene, events: Sequence[RouteEvent], rng: np.rando
     sentences = [clauses[0]]
     rest = clauses[1:]
     while rest:
-        size = min(int(rng.choice(3, p=_SENTENCE_SIZES)) + 1, len(rest))
+        size = min(draw(rng, _SENTENCE_SIZES) + 1, len(rest))
         group, rest = rest[:size], rest[size:]
         if len(group) == 1:
             sentences.append(group[0])

@@ -45,7 +45,8 @@ from .textures import KIND_FURNITURE, LEVELS, SKIRTING_M, TEXTURE_LOG2, scene_ma
 if numba.config.THREADING_LAYER == "default":
     numba.config.THREADING_LAYER = "workqueue"
 
-_SKIRTING_RGB = (222.0, 220.0, 214.0)
+_SKIRTING_RGB = np.array([222.0, 220.0, 214.0])
+_SKIRTING_BGR = np.ascontiguousarray(_SKIRTING_RGB[::-1])
 # brightness of a vertical face by the direction its normal points: -x, +x, -y, +y
 _FACE_SHADE = np.array([0.80, 0.95, 0.87, 1.0], dtype=np.float64)
 _TOP_SHADE = 1.08  # furniture tops catch the ceiling light
@@ -112,19 +113,25 @@ class FrameBuffers:
     Collection renders a trajectory, encodes it and renders the next one: fresh arrays of a
     trajectory's size (14 MB at 160x320) fault in page by page on every call, which costs 6-10 %
     of the rendering there. A RenderOutput drawn from these buffers is a view into them, valid
-    until the next call that uses them."""
+    until the next call that uses them.
+
+    The colour memory is in OpenCV's BGR order (the kernel gets its materials with the channels
+    swapped, so it writes the same values), and the RGB array of the output is its channel-reversed
+    view: the JPEG encoder then takes the memory as it is instead of a channel-swap pass over every
+    frame, a tenth of the encoding at 64x128."""
 
     def __init__(self) -> None:
-        self._rgb = np.empty((0, 0, 0, 3), dtype=np.uint8)
+        self._bgr = np.empty((0, 0, 0, 3), dtype=np.uint8)
         self._depth = np.empty((0, 0, 0), dtype=np.float32)
 
     def take(self, n: int, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
-        held = self._rgb.shape[0] if self._rgb.shape[1:3] == (height, width) else 0
+        """(bgr, depth) arrays for n frames."""
+        held = self._bgr.shape[0] if self._bgr.shape[1:3] == (height, width) else 0
         if held < n or held == 0:
             frames = max(n, 2 * held)  # a longer trajectory: grow with room to spare
-            self._rgb = np.empty((frames, height, width, 3), dtype=np.uint8)
+            self._bgr = np.empty((frames, height, width, 3), dtype=np.uint8)
             self._depth = np.empty((frames, height, width), dtype=np.float32)
-        return self._rgb[:n], self._depth[:n]
+        return self._bgr[:n], self._depth[:n]
 
 
 _RESOLUTION = re.compile(r"^\s*(\d+)\s*[xX]\s*(\d+)\s*$")
@@ -154,6 +161,7 @@ class _Pack:
     meta: np.ndarray  # (S, 7) int64: cell offset, rows, cols, material base, default wall, ceiling, default floor
     res: np.ndarray  # (S,) float64
     matf: np.ndarray  # (M, 9) float64: colour lo (3), (hi - lo) / 255 (3), texels/m, u offset, v offset
+    matf_bgr: np.ndarray  # matf with the colours in blue, green, red order (rendering into BGR memory)
     mati: np.ndarray  # (M, 3) int32
     scenes: tuple[Scene, ...]  # keeps the scenes (and so their ids) alive while cached
 
@@ -193,6 +201,7 @@ def _build_pack(scenes: Sequence[Scene]) -> _Pack:
         mati.append(mats.ints)
         cell_off += rows * cols
         mat_off += len(mats.floats)
+    kernel_matf = _kernel_materials(np.concatenate(matf))
     return _Pack(
         heights=_frozen(np.concatenate(heights)),
         cells=_frozen(np.concatenate(cells)),
@@ -200,7 +209,8 @@ def _build_pack(scenes: Sequence[Scene]) -> _Pack:
         skip=_frozen(np.concatenate(skip)),
         meta=_frozen(np.asarray(meta, dtype=np.int64)),
         res=_frozen(np.asarray(res, dtype=np.float64)),
-        matf=_frozen(_kernel_materials(np.concatenate(matf))),
+        matf=_frozen(kernel_matf),
+        matf_bgr=_frozen(kernel_matf[:, [2, 1, 0, 5, 4, 3, 6, 7, 8]]),
         mati=_frozen(np.concatenate(mati).astype(np.int32)),
         scenes=tuple(scenes),
     )
@@ -337,7 +347,7 @@ def _wall_shade(z, wall_h):
 
 @njit(cache=True, fastmath=False)
 def _column(n, col, heights, cells, ao, skip, meta, sres, frame_scene, poses, H, W, f, cx, cy, cam_h, wall_h,
-            matf, mati, texels, offsets, face_shade, rgb, depth):
+            matf, mati, texels, offsets, face_shade, skirting, rgb, depth):
     s = frame_scene[n]
     off = meta[s, 0]
     rows = meta[s, 1]
@@ -502,7 +512,7 @@ def _column(n, col, heights, cells, ao, skip, meta, sres, frame_scene, poses, H,
                         if z < SKIRTING_M:
                             edge = 0.82 if z > SKIRTING_M - 0.012 else 1.0
                             for c in range(3):
-                                x = _SKIRTING_RGB[c] * shade * edge
+                                x = skirting[c] * shade * edge
                                 rgb[n, row, col, c] = np.uint8(min(max(x, 0.0), 255.0) + 0.5)
                             depth[n, row, col] = t_enter
                             z += dzdr
@@ -557,13 +567,13 @@ def _column(n, col, heights, cells, ao, skip, meta, sres, frame_scene, poses, H,
 
 @njit(cache=True, nogil=True, fastmath=False)
 def _render_jobs(start, stop, heights, cells, ao, skip, meta, sres, frame_scene, poses, H, W, f, cx, cy, cam_h, wall_h,
-                 matf, mati, texels, offsets, face_shade, rgb, depth):
+                 matf, mati, texels, offsets, face_shade, skirting, rgb, depth):
     """Columns start..stop-1 of the batch (job = frame * W + column); runs without the GIL."""
     for job in range(start, stop):
         n = job // W
         col = job - n * W
         _column(n, col, heights, cells, ao, skip, meta, sres, frame_scene, poses, H, W, f, cx, cy, cam_h, wall_h,
-                matf, mati, texels, offsets, face_shade, rgb, depth)
+                matf, mati, texels, offsets, face_shade, skirting, rgb, depth)
 
 
 _POOL: ThreadPoolExecutor | None = None
@@ -621,17 +631,20 @@ def _launch(pack: _Pack, frame_scene: np.ndarray, poses: np.ndarray, camera: Cam
     n = len(poses)
     H, W = int(camera.height), int(camera.width)
     if buffers is None:
-        rgb = np.empty((n, H, W, 3), dtype=np.uint8)
+        colour = rgb = np.empty((n, H, W, 3), dtype=np.uint8)
         depth = np.empty((n, H, W), dtype=np.float32)
-    else:
-        rgb, depth = buffers.take(n, H, W)
+        matf, skirting = pack.matf, _SKIRTING_RGB
+    else:  # BGR memory: the same kernel writes each channel's value into the swapped slot
+        colour, depth = buffers.take(n, H, W)
+        rgb = colour[..., ::-1]
+        matf, skirting = pack.matf_bgr, _SKIRTING_BGR
     if n:
         bank = texture_bank()
         args = (
             pack.heights, pack.cells, pack.ao, pack.skip, pack.meta, pack.res, frame_scene, poses,
             np.int64(H), np.int64(W), float(camera.focal), 0.5 * W, 0.5 * H,
             float(camera.camera_height_m), float(WALL_HEIGHT_M),
-            pack.matf, pack.mati, bank.texels, bank.offsets, _FACE_SHADE, rgb, depth,
+            matf, pack.mati, bank.texels, bank.offsets, _FACE_SHADE, skirting, colour, depth,
         )
         _run_jobs(n * W, args)
     return RenderOutput(rgb=rgb, depth=depth, poses=poses.copy())
