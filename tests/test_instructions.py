@@ -155,4 +155,3 @@ def test_table_draws_replay_generator_choice_exactly():
         assert ours.random() == theirs.random()  # the same state afterwards: one draw per call
     with pytest.raises(ValueError):
         choice_table(np.ones(2)).__setitem__(0, 0.5)  # read-only: shared by every draw of a scene
-
