@@ -110,17 +110,24 @@ class _Scratch(threading.local):
     fill and page faults on every call (a large share of an A* call in a collection worker), so
     the kernel resets just the cells it touched before it returns."""
 
-    size = 0
+    def __init__(self) -> None:  # runs once in every thread that touches the scratch
+        self._allocate(0)
+
+    @property
+    def size(self) -> int:
+        return len(self.g)
+
+    def _allocate(self, n: int) -> None:
+        self.g = np.full(n, np.inf)
+        self.parent = np.full(n, -1, dtype=np.int64)
+        self.closed = np.zeros(n, dtype=np.bool_)
+        self.touched = np.empty(n, dtype=np.int64)
+        self.keys = np.empty(8 * n + 8)
+        self.vals = np.empty(8 * n + 8, dtype=np.int64)
 
     def take(self, n: int):
         if self.size < n:
-            self.g = np.full(n, np.inf)
-            self.parent = np.full(n, -1, dtype=np.int64)
-            self.closed = np.zeros(n, dtype=np.bool_)
-            self.touched = np.empty(n, dtype=np.int64)
-            self.keys = np.empty(8 * n + 8)
-            self.vals = np.empty(8 * n + 8, dtype=np.int64)
-            self.size = n
+            self._allocate(n)
         return self.g, self.parent, self.closed, self.touched, self.keys, self.vals
 
 

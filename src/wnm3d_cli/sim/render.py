@@ -47,6 +47,8 @@ if numba.config.THREADING_LAYER == "default":
 
 _SKIRTING_RGB = np.array([222.0, 220.0, 214.0])
 _SKIRTING_BGR = np.ascontiguousarray(_SKIRTING_RGB[::-1])
+# kernel material columns (see _Pack.matf) with the red and blue entries of both colours exchanged
+_BGR_MATERIAL_COLUMNS = [2, 1, 0, 5, 4, 3, 6, 7, 8]
 # brightness of a vertical face by the direction its normal points: -x, +x, -y, +y
 _FACE_SHADE = np.array([0.80, 0.95, 0.87, 1.0], dtype=np.float64)
 _TOP_SHADE = 1.08  # furniture tops catch the ceiling light
@@ -210,7 +212,7 @@ def _build_pack(scenes: Sequence[Scene]) -> _Pack:
         meta=_frozen(np.asarray(meta, dtype=np.int64)),
         res=_frozen(np.asarray(res, dtype=np.float64)),
         matf=_frozen(kernel_matf),
-        matf_bgr=_frozen(kernel_matf[:, [2, 1, 0, 5, 4, 3, 6, 7, 8]]),
+        matf_bgr=_frozen(kernel_matf[:, _BGR_MATERIAL_COLUMNS]),
         mati=_frozen(np.concatenate(mati).astype(np.int32)),
         scenes=tuple(scenes),
     )
