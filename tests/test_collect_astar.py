@@ -169,10 +169,10 @@ def test_batch_encoders_give_the_reference_bytes():
     assert encode_depth(depth[2]) == reference[2].tobytes()
     frames = rng.integers(0, 256, size=(4, 16, 24, 3), dtype=np.uint8)
     for fmt in ("jpeg", "png"):
-        batch = encode_rgb_batch(frames, fmt, 95)
+        batch = [bytes(b) for b in encode_rgb_batch(frames, fmt, 95)]
         assert batch == [encode_rgb(f, fmt, 95) for f in frames]
         bgr_memory = np.ascontiguousarray(frames[..., ::-1])  # FrameBuffers' layout: an RGB view of BGR memory
-        assert encode_rgb_batch(bgr_memory[..., ::-1], fmt, 95) == batch
+        assert [bytes(b) for b in encode_rgb_batch(bgr_memory[..., ::-1], fmt, 95)] == batch
     assert np.array_equal(decode_rgb(encode_rgb_batch(frames, "png")[1]), frames[1])
 
 
@@ -184,6 +184,9 @@ def test_column_builders_match_plain_pyarrow_arrays():
 
     depth = np.arange(3 * 4 * 5, dtype="<u2").reshape(3, 4, 5)
     assert A._fixed_width_binary(depth).equals(pa.array([f.tobytes() for f in depth], type=pa.binary()))
+    encoded = [np.frombuffer(b, dtype=np.uint8) for b in (b"\xff\xd8jpeg", b"", b"png\x00\x01")]
+    assert A._variable_width_binary(encoded).equals(pa.array([bytes(v) for v in encoded], type=pa.binary()))
+    assert A._variable_width_binary([]).equals(pa.array([], type=pa.binary()))
     routes = [np.array([[0.0, 1.0], [2.5, -3.0]]), np.array([[7.0, 8.0]])]
     want = pa.array([r.tolist() for r in routes], type=EPISODES.field("route").type)
     assert A._xy_lists(routes).equals(want)

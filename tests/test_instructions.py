@@ -55,6 +55,40 @@ def test_resample_keeps_ends_and_spacing():
     assert np.allclose(np.linalg.norm(np.diff(pts, axis=0), axis=1), 0.1)
 
 
+def test_douglas_peucker_keeps_what_the_numpy_formulation_keeps():
+    from wnm3d_cli.sim.instructions import _simplify
+
+    def reference(points, tol):  # the array formulation the compiled one replaced
+        keep, stack = {0, len(points) - 1}, [(0, len(points) - 1)]
+        while stack:
+            a, b = stack.pop()
+            if b <= a + 1:
+                continue
+            d = points[b] - points[a]
+            length = float(np.hypot(*d))
+            mid = points[a + 1 : b] - points[a]
+            dist = np.hypot(mid[:, 0], mid[:, 1]) if length < 1e-9 else np.abs(mid[:, 0] * d[1] - mid[:, 1] * d[0]) / length
+            k = int(np.argmax(dist))
+            if dist[k] > tol:
+                keep.add(a + 1 + k)
+                stack.extend([(a, a + 1 + k), (a + 1 + k, b)])
+        return sorted(keep)
+
+    # an L: the corner alone is kept; a 0.2 m bump stays below a 0.3 m tolerance
+    corner = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [2.0, 1.0], [2.0, 2.0]])
+    assert _simplify(corner, 0.3) == [0, 2, 4]
+    assert _simplify(np.array([[0.0, 0.0], [1.0, 0.2], [2.0, 0.0]]), 0.3) == [0, 2]
+    assert _simplify(np.array([[0.0, 0.0], [1.0, 1.0]]), 0.3) == [0, 1]
+    assert _simplify(np.array([[0.5, 0.5]]), 0.3) == [0] and _simplify(np.empty((0, 2)), 0.3) == []
+    rng = np.random.default_rng(11)
+    for n in (3, 5, 40, 120):
+        for _ in range(60):
+            walk = np.cumsum(rng.normal(0.0, 0.3, size=(n, 2)), axis=0)
+            if rng.random() < 0.3:
+                walk[-1] = walk[0]  # a closed loop: the zero-length chord measures plain distances
+            assert _simplify(walk, 0.3) == reference(walk, 0.3)
+
+
 def test_straight_route_has_no_turn_and_says_how_far():
     scene = _scene()
     route = [(1.0, 1.5), (4.0, 1.5)]

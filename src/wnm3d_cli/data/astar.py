@@ -113,7 +113,7 @@ def produce_shard(recipe: Recipe, job: ShardJob, timings: dict[str, float] | Non
                 pa.array(np.concatenate(frame_episode)),
                 pa.array(np.concatenate(frame_index)),
                 pa.FixedSizeListArray.from_arrays(pose_flat, 3),
-                pa.array(images, type=pa.binary()),
+                _variable_width_binary(images),
                 pa.chunked_array([_fixed_width_binary(d) for d in depths], type=pa.binary()),  # no big copy
             ],
             schema=schema.frames_schema(KIND),
@@ -156,6 +156,17 @@ def _xy_lists(polylines: list[np.ndarray]) -> pa.Array:
     flat = np.concatenate(polylines).reshape(-1) if polylines else np.empty(0)
     xy = pa.FixedSizeListArray.from_arrays(pa.array(flat, type=pa.float64()), 2)
     return pa.ListArray.from_arrays(pa.array(offsets), xy, type=schema.EPISODES.field("route").type)
+
+
+def _variable_width_binary(values: list[np.ndarray]) -> pa.Array:
+    """A binary array of 1-D uint8 arrays (the encoder's buffers), joined into one buffer: the
+    Arrow content of `pa.array([bytes(v) for v in values])` without a bytes object per value."""
+    lengths = np.array([len(v) for v in values], dtype=np.int64)
+    offsets = np.concatenate([[0], np.cumsum(lengths)])
+    if offsets[-1] >= 2**31:
+        return pa.array([bytes(v) for v in values], type=pa.binary())
+    data = np.concatenate(values) if values else np.empty(0, dtype=np.uint8)
+    return pa.Array.from_buffers(pa.binary(), len(values), [None, pa.py_buffer(offsets.astype(np.int32)), pa.py_buffer(data)])
 
 
 def _fixed_width_binary(frames: np.ndarray) -> pa.Array:

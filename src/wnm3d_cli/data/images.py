@@ -34,22 +34,24 @@ def _params(fmt: str, quality: int) -> tuple[str, list[int]]:
     raise UserError(f"unknown image format {fmt!r}; expected jpeg or png")
 
 
-def _encode_bgr(bgr: np.ndarray, ext: str, params: list[int], fmt: str) -> bytes:
+def _encode_bgr(bgr: np.ndarray, ext: str, params: list[int], fmt: str) -> np.ndarray:
+    """The encoded bytes as the encoder's own uint8 buffer (no copy into a bytes object)."""
     ok, buf = cv2.imencode(ext, bgr, params)
     if not ok:
         raise RuntimeError(f"could not encode a {bgr.shape} frame as {fmt}")
-    return buf.tobytes()
+    return buf
 
 
 def encode_rgb(rgb: np.ndarray, fmt: str, quality: int = 95, *, bgr: bool = False) -> bytes:
     """Encoded bytes of one frame; `bgr=True` says the array is already in OpenCV's channel order."""
     ext, params = _params(fmt, quality)
     frame = rgb if bgr else np.ascontiguousarray(rgb[..., ::-1])
-    return _encode_bgr(frame, ext, params, fmt)
+    return _encode_bgr(frame, ext, params, fmt).tobytes()
 
 
-def encode_rgb_batch(rgb: np.ndarray, fmt: str, quality: int = 95) -> list[bytes]:
-    """Encode frames (N, H, W, 3) uint8; the same bytes as `encode_rgb` frame by frame."""
+def encode_rgb_batch(rgb: np.ndarray, fmt: str, quality: int = 95) -> list[np.ndarray]:
+    """Encode frames (N, H, W, 3) uint8; the same bytes as `encode_rgb` frame by frame, each as a
+    1-D uint8 array (`bytes(a)` is the encoded frame), ready to be joined into one column buffer."""
     ext, params = _params(fmt, quality)
     rgb = np.asarray(rgb)
     if rgb.ndim != 4 or rgb.shape[-1] != 3:

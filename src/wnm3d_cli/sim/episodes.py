@@ -47,7 +47,7 @@ from ..recipe import ExpertConfig
 from .draws import choice_table, draw
 from .geometry import pixel_to_world
 from .instructions import generate_instruction
-from .scene import AGENT_DILATION_PX, BENCHMARK_VERSION, Scene, load_scene, scene_ids
+from .scene import AGENT_DILATION_PX, BENCHMARK_VERSION, SCENE_SETS, Scene, load_scene, scene_ids
 
 if TYPE_CHECKING:  # the expert imports the simulator, not the other way round at import time
     from ..expert import ExpertPlan
@@ -405,7 +405,7 @@ def training_task(index: int, seed: int) -> Episode:
 
 def training_scene(index: int, seed: int) -> str:
     """The seen scene of training task `index` (shared by its goal group)."""
-    cycle, position = divmod(index // TRAIN_GOAL_GROUP, len(scene_ids("seen")))
+    cycle, position = divmod(index // TRAIN_GOAL_GROUP, SCENE_SETS["seen"])
     return _scene_cycle(seed, cycle)[position]
 
 

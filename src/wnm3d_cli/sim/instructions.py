@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from typing import Literal, Sequence
 
 import numpy as np
+from numba import njit
 
 from .draws import choice_table, draw
 from .geometry import wrap_angle
@@ -63,25 +64,42 @@ def resample_polyline(points, step: float) -> np.ndarray:
 
 def _simplify(points: np.ndarray, tol: float) -> list[int]:
     """Douglas-Peucker on a polyline; returns kept indices (first and last always)."""
-    keep = {0, len(points) - 1}
-    stack = [(0, len(points) - 1)]
-    while stack:
-        a, b = stack.pop()
+    return _douglas_peucker(np.ascontiguousarray(points, dtype=np.float64), float(tol)).tolist()
+
+
+@njit(cache=True)
+def _douglas_peucker(points, tol):
+    """Kept indices, ascending. Each split depends on its own segment only, so the order the
+    segments are taken in does not matter; the distances are the numpy expressions' own operations
+    (cross product over `hypot` of the chord, the first farthest point), so the kept set is theirs."""
+    n = points.shape[0]
+    keep = np.zeros(n, dtype=np.bool_)
+    if n == 0:
+        return np.flatnonzero(keep)
+    keep[0] = keep[n - 1] = True
+    stack = np.empty((2 * n, 2), dtype=np.int64)
+    stack[0, 0], stack[0, 1] = 0, n - 1
+    top = 1
+    while top > 0:
+        top -= 1
+        a, b = stack[top, 0], stack[top, 1]
         if b <= a + 1:
             continue
-        p, q = points[a], points[b]
-        d = q - p
-        length = float(np.hypot(*d))
-        mid = points[a + 1 : b] - p
-        if length < 1e-9:
-            dist = np.hypot(mid[:, 0], mid[:, 1])
-        else:
-            dist = np.abs(mid[:, 0] * d[1] - mid[:, 1] * d[0]) / length
-        k = int(np.argmax(dist))
-        if dist[k] > tol:
-            keep.add(a + 1 + k)
-            stack.extend([(a, a + 1 + k), (a + 1 + k, b)])
-    return sorted(keep)
+        px, py = points[a, 0], points[a, 1]
+        dx, dy = points[b, 0] - px, points[b, 1] - py
+        length = np.hypot(dx, dy)
+        far, k = -1.0, a + 1
+        for i in range(a + 1, b):
+            mx, my = points[i, 0] - px, points[i, 1] - py
+            dist = np.hypot(mx, my) if length < 1e-9 else abs(mx * dy - my * dx) / length
+            if dist > far:
+                far, k = dist, i
+        if far > tol:
+            keep[k] = True
+            stack[top, 0], stack[top, 1] = a, k
+            stack[top + 1, 0], stack[top + 1, 1] = k, b
+            top += 2
+    return np.flatnonzero(keep)
 
 
 def _turn_word(angle_rad: float) -> str:
