@@ -127,6 +127,22 @@ def test_inspect_summarises_and_draws(dataset, tmp_path):
     assert (tmp_path / "sheet.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_contact_sheet_captions_end_inside_their_band(dataset):
+    # the band fits the longest instruction: every caption is drawn whole, none runs into the next row
+    from wnm3d_cli.data.reader import DatasetReader
+    from wnm3d_cli.data.summary import CAPTION_MARGIN_PX, contact_sheet
+
+    sheet = contact_sheet(DatasetReader(dataset), count=9, columns=3)
+    tile_h = 64 * (256 // 128)
+    band = sheet.shape[0] // 3 - tile_h
+    assert sheet.shape == (3 * (tile_h + band), 3 * 256, 3) and band > 13
+    for row in range(3):
+        bottom = sheet[row * (tile_h + band) + tile_h + band - CAPTION_MARGIN_PX + 1 : (row + 1) * (tile_h + band)]
+        assert (bottom == 255).all()  # blank under every caption
+        text = sheet[row * (tile_h + band) + tile_h : (row + 1) * (tile_h + band)]
+        assert (text < 128).any()  # and the captions are there
+
+
 def test_bad_input_is_one_line_exit_2(dataset, tmp_path):
     for args in (["collect-astar", "--tasks", 0, "--out", tmp_path / "z"],
                  ["collect-astar", "--tasks", -3, "--out", tmp_path / "z"],

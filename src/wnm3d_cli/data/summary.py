@@ -43,26 +43,34 @@ def summarize(reader: DatasetReader) -> dict:
     }
 
 
+CAPTION_MARGIN_PX = 4  # blank rows under the longest caption
+
+
 def contact_sheet(reader: DatasetReader, count: int = 12, seed: int = 0, columns: int = 3) -> np.ndarray:
-    """A grid of sampled frames, each captioned with its episode's instruction."""
+    """A grid of sampled frames, each captioned with its episode's whole instruction (the caption
+    band is as tall as the longest caption needs)."""
     rng = np.random.default_rng(seed)
     ids = reader.episode_indices()
     picks = rng.choice(len(ids), size=min(count, len(ids)), replace=False) if ids else []
     h, w = reader.info["image"]["height"], reader.info["image"]["width"]
     scale = max(1, 256 // w)
-    tile_w, text_h = w * scale, 96
-    rows = (len(picks) + columns - 1) // columns
-    sheet = Image.new("RGB", (columns * tile_w, max(rows, 1) * (h * scale + text_h)), (255, 255, 255))
-    draw = ImageDraw.Draw(sheet)
+    tile_w, tile_h = w * scale, h * scale
     font = ImageFont.load_default()
-    for n, i in enumerate(picks):
+    measure = ImageDraw.Draw(Image.new("RGB", (1, 1)))
+    tiles = []
+    for i in picks:
         episode = ids[int(i)]
-        num_frames = reader.episode(episode)["num_frames"]
-        frame = int(rng.integers(0, num_frames))
-        img = Image.fromarray(reader.rgb(episode, [frame])[0]).resize((tile_w, h * scale), Image.NEAREST)
-        x, y = (n % columns) * tile_w, (n // columns) * (h * scale + text_h)
-        sheet.paste(img, (x, y))
+        frame = int(rng.integers(0, reader.episode(episode)["num_frames"]))
         caption = f"ep {episode} t={frame}: " + reader.episode(episode)["instruction"]
-        lines = textwrap.wrap(caption, width=max(20, tile_w // 6))[:8]
-        draw.multiline_text((x + 3, y + h * scale + 2), "\n".join(lines), fill=(0, 0, 0), font=font)
+        tiles.append((episode, frame, "\n".join(textwrap.wrap(caption, width=max(20, tile_w // 6)))))
+    text_h = max((measure.multiline_textbbox((3, 2), text, font=font)[3] for *_, text in tiles), default=0)
+    text_h += CAPTION_MARGIN_PX
+    rows = (len(tiles) + columns - 1) // columns
+    sheet = Image.new("RGB", (columns * tile_w, max(rows, 1) * (tile_h + text_h)), (255, 255, 255))
+    draw = ImageDraw.Draw(sheet)
+    for n, (episode, frame, text) in enumerate(tiles):
+        img = Image.fromarray(reader.rgb(episode, [frame])[0]).resize((tile_w, tile_h), Image.NEAREST)
+        x, y = (n % columns) * tile_w, (n // columns) * (tile_h + text_h)
+        sheet.paste(img, (x, y))
+        draw.multiline_text((x + 3, y + tile_h + 2), text, fill=(0, 0, 0), font=font)
     return np.asarray(sheet)
