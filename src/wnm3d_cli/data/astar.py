@@ -161,23 +161,26 @@ def _xy_lists(polylines: list[np.ndarray]) -> pa.Array:
 def _variable_width_binary(values: list[np.ndarray]) -> pa.Array:
     """A binary array of 1-D uint8 arrays (the encoder's buffers), joined into one buffer: the
     Arrow content of `pa.array([bytes(v) for v in values])` without a bytes object per value."""
-    lengths = np.array([len(v) for v in values], dtype=np.int64)
-    offsets = np.concatenate([[0], np.cumsum(lengths)])
-    if offsets[-1] >= 2**31:
-        return pa.array([bytes(v) for v in values], type=pa.binary())
+    offsets = np.concatenate([[0], np.cumsum([len(v) for v in values], dtype=np.int64)])
     data = np.concatenate(values) if values else np.empty(0, dtype=np.uint8)
-    return pa.Array.from_buffers(pa.binary(), len(values), [None, pa.py_buffer(offsets.astype(np.int32)), pa.py_buffer(data)])
+    return _binary_array(data, offsets)
 
 
 def _fixed_width_binary(frames: np.ndarray) -> pa.Array:
     """A binary array with one value per leading row of `frames`, built over its buffer (no per-frame bytes)."""
     n = len(frames)
     width = frames[0].nbytes if n else 0
-    if n * width >= 2**31:
-        return pa.array([f.tobytes() for f in frames], type=pa.binary())
     data = np.ascontiguousarray(frames).view(np.uint8).reshape(-1)
-    offsets = (np.arange(n + 1, dtype=np.int64) * width).astype(np.int32)
-    return pa.Array.from_buffers(pa.binary(), n, [None, pa.py_buffer(offsets), pa.py_buffer(data)])
+    return _binary_array(data, np.arange(n + 1, dtype=np.int64) * width)
+
+
+def _binary_array(data: np.ndarray, offsets: np.ndarray) -> pa.Array:
+    """Arrow binary values data[offsets[i]:offsets[i + 1]] over the one buffer; a column past
+    binary's 2 GiB offsets is built value by value instead (pyarrow chunks it)."""
+    n = len(offsets) - 1
+    if offsets[-1] >= 2**31:
+        return pa.array([data[offsets[i] : offsets[i + 1]].tobytes() for i in range(n)], type=pa.binary())
+    return pa.Array.from_buffers(pa.binary(), n, [None, pa.py_buffer(offsets.astype(np.int32)), pa.py_buffer(data)])
 
 
 def warm_scene(recipe: Recipe, scene_id: str) -> None:

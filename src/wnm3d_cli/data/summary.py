@@ -60,8 +60,9 @@ def contact_sheet(reader: DatasetReader, count: int = 12, seed: int = 0, columns
     tiles = []
     for i in picks:
         episode = ids[int(i)]
-        frame = int(rng.integers(0, reader.episode(episode)["num_frames"]))
-        caption = f"ep {episode} t={frame}: " + reader.episode(episode)["instruction"]
+        row = reader.episode(episode)
+        frame = int(rng.integers(0, row["num_frames"]))
+        caption = f"ep {episode} t={frame}: " + row["instruction"]
         tiles.append((episode, frame, "\n".join(textwrap.wrap(caption, width=max(20, tile_w // 6)))))
     text_h = max((measure.multiline_textbbox((3, 2), text, font=font)[3] for *_, text in tiles), default=0)
     text_h += CAPTION_MARGIN_PX
