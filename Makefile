@@ -41,7 +41,8 @@ AGENTS := random forward oracle
 SPLITS := seen unseen
 # metrics files of a variant ($1) and configuration ($2) on both splits
 metrics = $(foreach s,$(SPLITS),$(RES)/$(1)/$(2)/$(s)/metrics.json)
-BASELINE_METRICS := $(foreach a,$(AGENTS),$(foreach s,$(SPLITS),$(RES)/baselines/$(a)/$(s)/metrics.json))
+# the built-in agents, then the behaviour-cloning baseline (a checkpoint of its own, trained on the A* data)
+BASELINE_METRICS := $(foreach a,$(AGENTS) bc,$(foreach s,$(SPLITS),$(RES)/baselines/$(a)/$(s)/metrics.json))
 ABLATION_METRICS := $(foreach v,$(VARIANTS),$(foreach c,$(CONFIGS),$(call metrics,$(v),$(c)))) $(BASELINE_METRICS)
 
 .PHONY: help setup test bench stage1 stage2 stage3 stage1grpo baselines eval ablation report curriculum clean-run
@@ -127,6 +128,14 @@ $(RES)/%/metrics.json: $$(CKPT)/$$(call part,1)/$$(call part,2)/final/config.jso
 $(RES)/baselines/%/metrics.json: | $(WNM3D)
 	$(STEP) evaluate $(R) --agent $(call part,1) --split $(call part,2) --seed $(SEED) --out $(RES)/baselines/$*
 
+# the behaviour-cloning baseline: the same A* shards, a plain action policy (one process: no ranks to
+# split over); its evaluation is a checkpoint's, so it takes --policy (the shortest stem wins over the rule above)
+$(CKPT)/bc/final/config.json: $(DATA)/astar/meta/info.json
+	$(SOLO) bc-train $(R) --data $(DATA)/astar --out $(CKPT)/bc
+
+$(RES)/baselines/bc/%/metrics.json: $(CKPT)/bc/final/config.json
+	$(STEP) evaluate $(R) --policy $(CKPT)/bc --split $* --seed $(SEED) --out $(RES)/baselines/bc/$*
+
 # ---- the report: rebuilt when any result, training log or report module is newer ----------------
 
 $(RES)/REPORT.md: $(wildcard $(RES)/*/*/*/metrics.json $(CKPT)/*/*/metrics.jsonl $(CKPT)/*/*/final/config.json) \
@@ -138,7 +147,7 @@ stage1: $(call metrics,$(VARIANT),stage1) ## Stage I (A* SFT) of VARIANT and its
 stage2: $(call metrics,$(VARIANT),stage2) ## Stage II (DAgger-SFT) of VARIANT and its seen/unseen metrics
 stage3: $(call metrics,$(VARIANT),stage3) ## Stage III (DanceGRPO from Stage II) of VARIANT and its metrics
 stage1grpo: $(call metrics,$(VARIANT),stage1grpo) ## The ablation's DanceGRPO straight from Stage I, for VARIANT
-baselines: $(BASELINE_METRICS) ## The random, forward and oracle agents on both splits
+baselines: $(BASELINE_METRICS) ## The random, forward and oracle agents and the bc baseline (trained first) on both splits
 eval: $(foreach c,stage1 stage2 stage3,$(call metrics,$(VARIANT),$(c))) baselines ## VARIANT's three stages and the baselines, evaluated
 ablation: $(ABLATION_METRICS) ## The paper's eight configurations ({3d,2d} x 4) and the baselines on both splits (seed SEED)
 report: $(RES)/REPORT.md ## results/REPORT.md, summary.json and figures/ from whatever has been run so far

@@ -73,7 +73,8 @@ def jobs_for(first: int, tasks: int, per_shard: int) -> list[ShardJob]:
 
 
 def scenes_of(recipe, jobs: list[ShardJob]) -> list[str]:
-    return sorted({training_scene(i, recipe.data.task_seed) for j in jobs for i in range(j.start, j.stop)})
+    return sorted({training_scene(i, recipe.data.task_seed, recipe.sim.level, recipe.data.goal_group)
+                   for j in jobs for i in range(j.start, j.stop)})
 
 
 def _cpu_seconds() -> float:

@@ -226,20 +226,21 @@ def test_training_tasks_share_goals_within_a_group_and_do_not_depend_on_order():
     from wnm3d_cli.expert import plan_expert
     from wnm3d_cli.sim import episodes as E
 
-    group = range(E.TRAIN_GOAL_GROUP)
-    tasks = [E.training_task(i, 7) for i in group]
-    assert len({t.scene_id for t in tasks}) == 1 == len({E.training_scene(i, 7) for i in group})
-    assert len({t.goal for t in tasks}) <= E.TRAIN_GOAL_GROUP // 2  # a field serves several tasks
+    size = 6
+    group = range(size)
+    tasks = [E.training_task(i, 7, goal_group=size) for i in group]
+    assert len({t.scene_id for t in tasks}) == 1 == len({E.training_scene(i, 7, goal_group=size) for i in group})
+    assert len({t.goal for t in tasks}) <= size // 2  # a field serves several tasks
     assert len({t.start for t in tasks}) == len(tasks)
     assert all(4.0 <= t.geodesic_m <= 15.0 for t in tasks)
-    assert E.training_scene(E.TRAIN_GOAL_GROUP, 7) == E.training_scene(2 * E.TRAIN_GOAL_GROUP - 1, 7)
+    assert E.training_scene(size, 7, goal_group=size) == E.training_scene(2 * size - 1, 7, goal_group=size)
     # groups visit every seen scene once before any scene gets a second group
-    first_cycle = {E.training_scene(g * E.TRAIN_GOAL_GROUP, 7) for g in range(len(E.scene_ids("seen")))}
+    first_cycle = {E.training_scene(g * size, 7, goal_group=size) for g in range(len(E.scene_ids("seen")))}
     assert first_cycle == set(E.scene_ids("seen"))
     # a task is a pure function of (index, seed): the same from cold caches, whatever ran before
     E._group_goals.cache_clear()
     E._PLANS.clear()
-    assert E.training_task(3, 7) == tasks[3]
+    assert E.training_task(3, 7, goal_group=size) == tasks[3]
     # the plan the sampler made is the one collection uses, and it is the expert's plan
     plan = tasks[3].plan()
     assert plan is tasks[3].plan()

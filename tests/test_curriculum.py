@@ -23,7 +23,7 @@ from cli_helpers import run as wnm3d
 
 ROOT = Path(__file__).resolve().parents[1]
 VARIANTS, CONFIGS, SPLITS = ("3d", "2d"), ("stage1", "stage2", "stage1grpo", "stage3"), ("seen", "unseen")
-AGENTS = ("random", "forward", "oracle")
+AGENTS = ("random", "forward", "oracle", "bc")  # bc: the behaviour-cloning baseline, trained by the chain
 # what a kill during 3d Stage II invalidates (relative to runs/smoke/)
 DOWNSTREAM = ("ckpt/3d/stage2", "ckpt/3d/stage3", "data/3d/records2", "data/3d/records2.ridge.json",
               "results/3d/stage2", "results/3d/stage3", "results/REPORT.md", "results/summary.json", "results/figures")
@@ -72,7 +72,9 @@ def test_the_dry_run_wires_the_eight_configurations(tmp_path):
         assert (f"--init {ckpt}/{v}/stage1 --data {data}/{v}/dagger1 --flow-ridge {data}/{v}/dagger1.ridge.json "
                 f"--out {ckpt}/{v}/stage1grpo") in text
     assert text.count("wnm3d grpo ") == 4 and text.count("wnm3d fit-flow-ridge ") == 4
-    assert text.count("wnm3d evaluate ") == 16 + 6 and text.count("--seed 1140") == 22
+    assert text.count("wnm3d evaluate ") == 16 + 8 and text.count("--seed 1140") == 24
+    assert f"bc-train --recipe smoke --data {data}/astar --out {ckpt}/bc" in text
+    assert f"evaluate --recipe smoke --policy {ckpt}/bc --split unseen --seed 1140" in text
     help_text = "\n" + make(tmp_path, "help").stdout
     for target in ("setup", "test", "stage1", "stage2", "stage3", "eval", "ablation", "report", "curriculum", "help"):
         assert f"\n{target} " in help_text, target
@@ -83,14 +85,14 @@ def test_under_torchrun_only_the_rank_aware_steps_are_launched_with_it(tmp_path)
     the ridge fit have no ranks, and several copies of them would race on one output folder."""
     launch = "LAUNCH=torchrun --nproc_per_node 2 -m wnm3d_cli.cli"
     lines = make(tmp_path, "-n", "ablation", launch).stdout.replace("\\\n", " ").splitlines()
-    for command in ("collect-astar", "sft", "dagger-collect", "grpo", "evaluate", "pretrain-vae", "pretrain-geo",
-                    "fit-flow-ridge"):
+    rankless = ("pretrain-vae", "pretrain-geo", "fit-flow-ridge", "bc-train")
+    for command in ("collect-astar", "sft", "dagger-collect", "grpo", "evaluate", *rankless):
         steps = [line for line in lines if f" {command} " in line]
         launched = {line.split()[1] == "torchrun" for line in steps}  # OMP_NUM_THREADS=1 <launcher> ...
-        assert steps and launched == {command not in ("pretrain-vae", "pretrain-geo", "fit-flow-ridge")}, command
+        assert steps and launched == {command not in rankless}, command
 
 
-@pytest.mark.parametrize("command", ["pretrain-vae", "pretrain-geo", "fit-flow-ridge"])
+@pytest.mark.parametrize("command", ["pretrain-vae", "pretrain-geo", "fit-flow-ridge", "bc-train"])
 def test_a_rankless_command_under_several_ranks_is_refused(tmp_path, command):
     env = {**os.environ, "WORLD_SIZE": "2", "RANK": "1"}
     proc = wnm3d(command, "--data", tmp_path / "data", "--out", tmp_path / "out", "--recipe", "smoke", check=False, env=env)

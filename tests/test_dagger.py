@@ -79,7 +79,7 @@ def test_every_row_holds_a_consistent_stage3_record(recipe, tables):
     from wnm3d_cli.data.schema import CHUNKS
     from wnm3d_cli.expert import expert_actions_from, geodesic_field
     from wnm3d_cli.rewards.record import RewardRecord
-    from wnm3d_cli.sim.episodes import training_task
+    from wnm3d_cli.sim.episodes import TaskSet
     from wnm3d_cli.sim.geometry import integrate_actions, wrap_angle
     from wnm3d_cli.sim.render import Camera, Renderer
     from wnm3d_cli.sim.scene import load_scene
@@ -93,7 +93,7 @@ def test_every_row_holds_a_consistent_stage3_record(recipe, tables):
         by_episode.setdefault(row["episode_index"], []).append(row)
     assert set(by_episode) == set(episodes)
     for ep, rows in by_episode.items():
-        task = training_task(ep, recipe.data.task_seed)
+        task = TaskSet.from_recipe(recipe).task(ep)
         scene = load_scene(task.scene_id)
         field = geodesic_field(scene, task.goal)
         route = task.plan(recipe.expert).points

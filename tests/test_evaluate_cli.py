@@ -43,7 +43,7 @@ def test_command_writes_log_metrics_and_table(oracle_run):
     assert {"episodes", "TL", "NE", "OS", "SR", "SPL"} <= set(metrics)
     assert metrics["episodes"] == N and metrics["SR"] == 1.0 and 0.0 <= metrics["SPL"] <= 1.0
     rows = lines(out)
-    assert sorted(r["episode_id"] for r in rows) == [f"seen-{i:05d}" for i in range(N)]
+    assert sorted(r["episode_id"] for r in rows) == [f"easy-seen-{i:05d}" for i in range(N)]  # smoke's level
     assert all(r["stopped"] and r["agent"] == "oracle" and len(r["trajectory"]) == r["steps"] + 1 for r in rows)
     for col in ("TL", "NE", "OS", "SR", "SPL"):
         assert col in proc.stdout
@@ -101,6 +101,7 @@ def test_fewer_episodes_than_logged_uses_the_prefix(oracle_run, tmp_path):
         (["--agent", "oracle", "--episodes", "0"], "--episodes"),
         (["--agent", "oracle", "--episodes", "1001"], "--episodes"),
         (["--agent", "oracle", "--num-shards", "2", "--shard-index", "2"], "--shard-index"),
+        (["--agent", "oracle", "--level", "hard"], "unknown level"),
     ],
 )
 def test_bad_input_is_one_line_exit_2_and_no_output(tmp_path, args, needle):
@@ -123,7 +124,7 @@ def test_malformed_recipe_is_refused(tmp_path):
 
 @pytest.mark.parametrize(
     "change",
-    [["--agent", "forward"], ["--split", "unseen"], ["--seed", "7"], ["--recipe", "cpu"]],
+    [["--agent", "forward"], ["--split", "unseen"], ["--seed", "7"], ["--recipe", "cpu"], ["--level", "full"]],
 )
 def test_stale_out_of_another_evaluation_is_refused(oracle_run, tmp_path, change):
     out, _ = oracle_run
@@ -133,3 +134,13 @@ def test_stale_out_of_another_evaluation_is_refused(oracle_run, tmp_path, change
     proc = cli("evaluate", *[x for kv in base.items() for x in kv], "--episodes", 2, "--out", out)
     assert proc.returncode == 2 and "another evaluation" in proc.stderr and "Traceback" not in proc.stderr
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+
+
+def test_any_agent_runs_on_the_full_level_too(tmp_path):
+    out = tmp_path / "full"
+    proc = cli("evaluate", "--agent", "oracle", "--level", "full", "--episodes", 2, "--out", out)
+    assert proc.returncode == 0, proc.stderr
+    rows = lines(out)
+    assert sorted(r["episode_id"] for r in rows) == ["seen-00000", "seen-00001"]
+    run = json.loads((out / "run.json").read_text())
+    assert run["benchmark"] == "homes-v1"

@@ -349,10 +349,11 @@ def test_evaluate_policy_writes_results_plots_and_videos(evaluated, ckpts):
     assert run["agent"] == "policy" and run["policy"]["path"] == str(ckpts[0].resolve())
     assert run["policy"]["step"] == 0 and run["policy"]["variant"] == "3d" and run["policy"]["recipe_hash"]
     rows = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
-    assert sorted(r["episode_id"] for r in rows) == ["seen-00000", "seen-00001"]
+    assert sorted(r["episode_id"] for r in rows) == ["easy-seen-00000", "easy-seen-00001"]  # smoke's level
     assert all(r["agent"] == "policy" and r["replans"] <= 2 for r in rows)
     assert json.loads((out / "metrics.json").read_text())["episodes"] == 2
-    assert {p.name for p in (out / "plots").iterdir()} == {"seen-00000.png", "seen-00001.png", "trajectories.png"}
+    assert {p.name for p in (out / "plots").iterdir()} == {"easy-seen-00000.png", "easy-seen-00001.png",
+                                                           "trajectories.png"}
     for r in rows:
         cap = cv2.VideoCapture(str(out / "videos" / f"{r['episode_id']}.mp4"))
         assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == len(r["trajectory"])  # each observed view once

@@ -17,6 +17,7 @@ from wnm3d_cli.errors import UserError
 from wnm3d_cli.recipe import load_recipe
 from wnm3d_cli.report import charts, paper
 from wnm3d_cli.report.build import write_report
+from wnm3d_cli.report.markdown import render
 from wnm3d_cli.report.summary import CONFIGS, collect, read_curve, tail_mean
 from wnm3d_cli.rollout.evaluation import evaluate, plan_evaluation
 
@@ -28,11 +29,13 @@ def metrics(tl=5.0, ne=2.0, os_=0.75, sr=0.5, spl=0.4, episodes=4) -> dict:
             "unreachable": 0, "infinite_ne": 0, "note": ""}
 
 
-def put_metrics(run: Path, rel: str, doc: dict, recipe_hash: str | None = None, seed: int = 1140) -> None:
+def put_metrics(run: Path, rel: str, doc: dict, recipe_hash: str | None = None, seed: int = 1140,
+                benchmark: str = "homes-easy-v1") -> None:
     folder = run / "results" / rel
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "metrics.json").write_text(json.dumps(doc))
-    key = {"recipe": "smoke", "recipe_hash": recipe_hash or f"hash-{rel.split('/')[0]}", "seed": seed}
+    key = {"benchmark": benchmark, "recipe": "smoke", "recipe_hash": recipe_hash or f"hash-{rel.split('/')[0]}",
+           "seed": seed}
     if not rel.startswith("baselines/"):
         key["policy"] = {"variant": rel.split("/")[0], "path": f"/somewhere/{rel}"}
     (folder / "run.json").write_text(json.dumps(key))
@@ -130,13 +133,31 @@ def test_missing_pieces_show_as_dash_and_are_listed(partial_run):
     assert "Not run yet (" in text and "2d stage2 checkpoint" in text
 
 
+def test_table1_shows_the_bc_baseline_among_the_agents(partial_run):
+    assert "baseline bc on seen" in collect(partial_run)["missing"]
+    for split, sr in (("seen", 0.4), ("unseen", 0.25)):
+        put_metrics(partial_run, f"baselines/bc/{split}", metrics(sr=sr))
+        run_file = partial_run / "results" / "baselines" / "bc" / split / "run.json"
+        key = json.loads(run_file.read_text()) | {"agent": "bc", "policy": {"model": "bc", "path": "/ckpt/bc/final"}}
+        run_file.write_text(json.dumps(key))
+    summary = collect(partial_run)
+    assert not [m for m in summary["missing"] if "bc" in m]
+    assert summary["recipe_hashes"] == {"3d": "hash-3d", "agents": "hash-baselines"}  # a checkpoint without a variant
+    text = write_report(partial_run).report.read_text()
+    (bc,) = table_rows(text, "BC (same data, same budget)")
+    assert bc[4] == "40.0" and bc[9] == "25.0"
+    first = [line.split("|")[1].strip() for line in text.split("## Table 1")[1].splitlines() if line.startswith("| ")]
+    assert first[1:6] == ["Random agent", "Forward agent", "Oracle (A* expert)", "BC (same data, same budget)",
+                          "**WNM-2D** (ours, full curriculum)"]
+
+
 def test_an_empty_run_folder_still_gives_a_report(tmp_path):
     run = tmp_path / "fresh"
     run.mkdir()
     result = write_report(run)
     summary = json.loads(result.summary.read_text())
     assert summary["recipe"] is None and summary["episodes"] == {"seen": None, "unseen": None}
-    assert len(summary["missing"]) == 6 + 8 + 16  # baselines, checkpoints, policy evaluations
+    assert len(summary["missing"]) == 8 + 8 + 16  # baselines (bc included), checkpoints, policy evaluations
     text = result.report.read_text()
     assert "no trajectory mosaic" in text
     assert {p.name for p in result.figures} == {"sr_spl_by_stage.png", "training_curves.png", "grpo_diagnostics.png"}
@@ -249,6 +270,16 @@ def test_recipe_disagreements_are_noted(partial_run):
                                                                "recipe hashes"]
     assert any("different seeds" in i for i in summary["issues"])
     assert any("unseen evaluations cover different episode counts" in i for i in summary["issues"])
+
+
+def test_the_level_is_named_and_a_mix_of_levels_noted(partial_run, tmp_path):
+    summary = collect(partial_run)
+    assert summary["level"] == "easy" and not any("levels" in i for i in summary["issues"])
+    text = render(summary, {}, [])
+    assert "## Table 1: closed-loop navigation on the `easy` level" in text
+    assert "## Table 2: training-stage ablation on the `easy` level" in text
+    put_metrics(partial_run, "2d/stage1/seen", metrics(), benchmark="homes-v1")
+    assert "the evaluations ran on 2 benchmark levels: easy, full" in collect(partial_run)["issues"]
 
 
 # ---- the command ---------------------------------------------------------------------------------------

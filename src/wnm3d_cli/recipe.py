@@ -25,8 +25,11 @@ from .errors import UserError
 
 @dataclass(frozen=True)
 class SimConfig:
-    """The embedded `homes` benchmark: scene sets, camera and motion limits."""
+    """The embedded `homes` benchmark: its level, camera and motion limits."""
 
+    # `full`: the benchmark as first frozen (4-15 m routes, ~2 doors); `easy`: 4-6 m routes across
+    # at most one door, rooms that look like their kind, one-clause goals (`sim/levels.py`)
+    level: Literal["full", "easy"] = "full"
     height: int = 160  # backbone frame height (pixels)
     width: int = 320  # backbone frame width (pixels)
     hfov_deg: float = 70.0  # GN-Bench horizontal field of view
@@ -68,6 +71,9 @@ class DataConfig:
     tasks: int = 16000
     dagger_tasks: int = 16000  # training tasks each `dagger-collect` rolls out (the paper: the same 16K)
     tasks_per_shard: int = 64
+    # consecutive training tasks that share a scene and a goal sequence (one geodesic sweep serves
+    # them); 1 gives every task its own goal, as the paper's independent A* tasks have
+    goal_group: int = 1
     image_format: Literal["png", "jpeg"] = "jpeg"
     jpeg_quality: int = 95
     task_seed: int = 7
@@ -366,6 +372,41 @@ class RewardConfig:
 
 
 @dataclass(frozen=True)
+class BcConfig:
+    """The behaviour-cloning baseline (`wnm3d bc-train`, issue 21): what it sees and how it trains.
+
+    It learns from the A* shards the world model learns from, with the same instruction tokens,
+    history rule and normalised first-block actions, so that its score calibrates the world
+    model's: a gap between the two is the world model's, not the data's.
+    """
+
+    views: int = 3  # history views, data.loader.history_indices(t, views): I_0 ... I_t
+    height: int = 32  # view size, area-downsampled from the sim frames (whole blocks)
+    width: int = 64
+    channels: tuple[int, ...] = (16, 32, 64)  # CNN widths per view (shared weights)
+    strides: tuple[int, ...] = (4, 2, 1)  # per layer; 3 or more is a patch embedding, else a 3x3 conv
+    feature_width: int = 128  # per-view feature after the CNN
+    embed_width: int = 64  # bag-of-words instruction embedding
+    # the instruction also scales and shifts every CNN layer's channels (FiLM, Perez et al. 2018), so
+    # the views are read for what the instruction names rather than beside it
+    film: bool = True
+    hidden: int = 256  # the MLP over [views; instruction]
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    warmup_ratio: float = 0.05  # cosine schedule with linear warm-up, as sft's
+    grad_clip: float = 1.0
+    batch_size: int = 64
+    steps: int = 20000  # each: batch_size (episode, t) pairs drawn uniformly over all frames
+    stop_weight: float = 1.0  # BCE on STOP beside the MSE on actions
+    # the stop label: the expert route still ahead of the frame is at most this long (the stopping
+    # reward's goal radius r_g, rewards.stopping.goal_radius_m)
+    stop_radius_m: float = 1.5
+    stop_threshold: float = 0.5  # the agent stops when sigmoid(stop logit) exceeds this
+    checkpoint_every: int = 2000
+    seed: int = 0
+
+
+@dataclass(frozen=True)
 class Recipe:
     """A whole run's configuration."""
 
@@ -380,6 +421,7 @@ class Recipe:
     grpo: GrpoConfig = field(default_factory=GrpoConfig)
     compute: ComputeConfig = field(default_factory=ComputeConfig)
     rewards: RewardConfig = field(default_factory=RewardConfig)
+    bc: BcConfig = field(default_factory=BcConfig)
 
     def to_dict(self) -> dict[str, Any]:
         return _to_plain(self)
@@ -539,6 +581,7 @@ def validate(recipe: Recipe) -> None:
         (0 < recipe.flow.cond_dropout < 1 or recipe.flow.cond_dropout == 0, "flow.cond_dropout must be in [0, 1)"),
         (recipe.expert.action_spacing_m > 0, "expert.action_spacing_m must be positive"),
         (recipe.data.tasks_per_shard > 0, "data.tasks_per_shard must be positive"),
+        (recipe.data.goal_group > 0, "data.goal_group must be positive"),
         (recipe.data.dagger_tasks > 0, "data.dagger_tasks must be positive"),
         (1 <= recipe.data.jpeg_quality <= 100, "data.jpeg_quality must be in [1, 100]"),
         (all(0 <= t < recipe.flow.sample_steps for s in recipe.grpo.strata for t in s),
@@ -548,7 +591,29 @@ def validate(recipe: Recipe) -> None:
         (recipe.grpo.condition_batch > 0 and recipe.grpo.updates > 0 and recipe.grpo.records > 0,
          "grpo.condition_batch, grpo.updates and grpo.records must be positive"),
         (abs(sum(recipe.grpo.chunk_weights) - 1.0) < 1e-6, "grpo.chunk_weights must sum to 1"),
+        *_bc_checks(recipe),
     ]
     for ok, message in checks:
         if not ok:
             raise UserError(f"recipe {recipe.name}: {message}")
+
+
+def _bc_checks(recipe: Recipe) -> list[tuple[bool, str]]:
+    bc, sim = recipe.bc, recipe.sim
+    return [
+        (bc.views >= 1, "bc.views must be at least 1"),
+        (bc.height > 0 and bc.width > 0 and sim.height % bc.height == 0 and sim.width % bc.width == 0,
+         f"bc.height x bc.width must divide the {sim.height}x{sim.width} sim frames into whole blocks"),
+        (len(bc.channels) > 0 and len(bc.channels) == len(bc.strides), "bc.channels and bc.strides must be "
+         "non-empty and of one length"),
+        (all(c > 0 for c in bc.channels) and all(s > 0 for s in bc.strides), "bc.channels and bc.strides must be positive"),
+        (bc.feature_width > 0 and bc.embed_width > 0 and bc.hidden > 0,
+         "bc.feature_width, bc.embed_width and bc.hidden must be positive"),
+        (bc.lr > 0 and bc.weight_decay >= 0 and bc.grad_clip > 0, "bc.lr and bc.grad_clip must be positive, "
+         "bc.weight_decay at least 0"),
+        (0 <= bc.warmup_ratio < 1, "bc.warmup_ratio must be in [0, 1)"),
+        (bc.batch_size > 0 and bc.steps > 0 and bc.checkpoint_every > 0,
+         "bc.batch_size, bc.steps and bc.checkpoint_every must be positive"),
+        (bc.stop_weight >= 0 and bc.stop_radius_m >= 0, "bc.stop_weight and bc.stop_radius_m must be at least 0"),
+        (0 < bc.stop_threshold < 1, "bc.stop_threshold must be in (0, 1)"),
+    ]

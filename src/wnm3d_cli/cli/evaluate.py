@@ -23,9 +23,14 @@ DEFAULT_PLOTS = 8  # with --policy
 def evaluate(
     agent: Optional[str] = typer.Option(None, "--agent", help=f"Built-in agent to evaluate: {', '.join(AGENTS)}."),
     policy: Optional[str] = typer.Option(
-        None, "--policy", help="Checkpoint folder of a trained policy (its recipe is used unless --recipe)."
+        None, "--policy",
+        help="Checkpoint folder of a trained policy: a world-action model or the bc baseline (its recipe is used "
+             "unless --recipe)."
     ),
     split: str = typer.Option("seen", "--split", help="Official split: seen or unseen."),
+    level: Optional[str] = typer.Option(
+        None, "--level", help="Benchmark level of the split: full or easy (default: the recipe's sim.level)."
+    ),
     seed: Optional[int] = typer.Option(None, "--seed", help="Inference seed (default: the recipe's eval.seed, 1140)."),
     episodes: Optional[int] = typer.Option(
         None, "--episodes", help="Evaluate the first N episodes of the split (default: the recipe's count)."
@@ -54,10 +59,17 @@ def evaluate(
     shard_index, num_shards = distributed_selection(shard_index, num_shards)
     spec = None
     if policy is not None:
+        from ..rollout.agents import BC_AGENT, inspect_bc, is_bc_checkpoint
         from ..rollout.policy import inspect_policy, policy_device
 
-        spec = inspect_policy(policy, load_recipe(recipe) if recipe is not None else None, variant)
-        resolved, name = spec.recipe, POLICY_AGENT
+        given = load_recipe(recipe) if recipe is not None else None
+        if is_bc_checkpoint(policy):
+            if variant is not None:
+                raise UserError(f"--variant names a world model's history prefix; the bc checkpoint {policy} has none")
+            spec, name = inspect_bc(policy, given), BC_AGENT
+        else:
+            spec, name = inspect_policy(policy, given, variant), POLICY_AGENT
+        resolved = spec.recipe
         device = device or policy_device(shard_index)
     else:
         resolved, name = load_recipe(recipe or "smoke", variant), agent
@@ -65,12 +77,13 @@ def evaluate(
         out, name, split, resolved.eval.seed if seed is None else seed, resolved,
         episodes=episodes, shard_index=shard_index, num_shards=num_shards, policy=spec, batch_size=batch_size,
         plots=(DEFAULT_PLOTS if spec is not None else 0) if plots is None else plots, video=video, device=device,
+        level=level,
     )
-    label = (f"policy {spec.path.parent.name}/{spec.path.name} (step {spec.config.get('step')})"
+    label = (f"{name} {spec.path.parent.name}/{spec.path.name} (step {spec.config.get('step')})"
              if spec is not None else name)
     err = Console(stderr=True)
     with Progress(
-        TextColumn(f"[bold]{label}[/] on {split}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+        TextColumn(f"[bold]{label}[/] on {plan.level} {split}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
         TimeRemainingColumn(), console=err, transient=False,
     ) as progress:
         task = progress.add_task("episodes", total=len(plan.mine()))
@@ -98,7 +111,7 @@ def evaluate(
         )
         return
     m = result.metrics
-    table = Table(title=f"{label} on {split} (seed {plan.seed}, recipe {resolved.name}, {m['episodes']} episodes)")
+    table = Table(title=f"{label} on {plan.level} {split} (seed {plan.seed}, recipe {resolved.name}, {m['episodes']} episodes)")
     for col in ("TL (m)", "NE (m)", "OS (%)", "SR (%)", "SPL (%)"):
         table.add_column(col, justify="right")
     table.add_row(_fmt(m["TL"]), _fmt(m["NE"]), _fmt(m["OS"], 100), _fmt(m["SR"], 100), _fmt(m["SPL"], 100))

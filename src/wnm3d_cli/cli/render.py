@@ -31,13 +31,15 @@ def parse_yaw(text: str) -> float:
 
 
 def _episode(text: str):
-    """``seen/12`` -> episode 12 of the frozen seen split."""
+    """``seen/12`` -> episode 12 of the frozen seen split; ``easy-seen/12`` -> of the easy level's."""
     from ..sim.episodes import official_split
+    from ..sim.levels import level_of_id
 
     split, sep, index = str(text).partition("/")
     if not sep or not index.strip().isdigit():
-        raise UserError(f"--episode must look like SPLIT/INDEX (e.g. seen/12), got {text!r}")
-    episodes = official_split(split.strip())
+        raise UserError(f"--episode must look like SPLIT/INDEX (e.g. seen/12 or easy-seen/12), got {text!r}")
+    level = level_of_id(split.strip())
+    episodes = official_split(split.strip()[len(level.id_prefix):], level.name)
     i = int(index)
     if i >= len(episodes):
         raise UserError(f"--episode {text}: the {split} split has episodes 0..{len(episodes) - 1}")

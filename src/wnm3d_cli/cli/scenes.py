@@ -9,22 +9,25 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from ..sim.scene import BENCHMARK_VERSION, load_scene, scene_ids
+from ..sim.levels import LEVELS, get_level, level_of_id
+from ..sim.scene import load_scene, scene_ids
 
 
 def scenes(
     split: str = typer.Option("seen", "--split", help="Scene set: seen or unseen."),
+    level: str = typer.Option("full", "--level", help=f"Benchmark level: {', '.join(LEVELS)}."),
     scene: Optional[str] = typer.Option(None, "--scene", help="Describe one scene, e.g. seen-0003."),
     as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
 ) -> None:
     """List and describe the procedural apartments of a scene set."""
-    ids = [scene] if scene else scene_ids(split)
+    benchmark = (level_of_id(scene) if scene else get_level(level)).benchmark
+    ids = [scene] if scene else scene_ids(split, level)
     described = [load_scene(s).describe() for s in ids]
     if as_json:
         for d in described:
             print(json.dumps(d))
         return
-    table = Table(title=f"{BENCHMARK_VERSION} scenes ({scene or split})")
+    table = Table(title=f"{benchmark} scenes ({scene or split})")
     for col in ("scene", "size (m)", "rooms", "doors", "landmarks", "free m²"):
         table.add_column(col)
     for d in described:

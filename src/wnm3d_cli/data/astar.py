@@ -27,7 +27,7 @@ import pyarrow as pa
 
 from ..expert import ExpertPlan
 from ..recipe import Recipe
-from ..sim.episodes import Episode, prepare_scene, training_task
+from ..sim.episodes import Episode, TaskSet, prepare_scene
 from ..sim.render import Camera, FrameBuffers, Renderer, render_threads
 from ..sim.scene import load_scene
 from . import schema
@@ -128,7 +128,7 @@ def produce_shard(recipe: Recipe, job: ShardJob, timings: dict[str, float] | Non
 
 def _plan_task(recipe: Recipe, task_id: int, clock: _Clock):
     with clock("sampling"):
-        task = training_task(task_id, recipe.data.task_seed)
+        task = TaskSet.from_recipe(recipe).task(task_id)
     with clock("planning"):  # the sampler's own plan, unless the recipe's expert differs from the default
         plan = task.plan(recipe.expert)
     return task_id, task, plan

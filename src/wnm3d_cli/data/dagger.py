@@ -200,12 +200,12 @@ class TaskCollector:
     def __init__(self, task_id: int, recipe: Recipe, source: PolicySource, seed: int, agent, camera):
         from ..expert import Unreachable, geodesic_field
         from ..rollout.harness import EpisodeRun
-        from ..sim.episodes import training_task
+        from ..sim.episodes import TaskSet
         from ..sim.render import Renderer
         from ..sim.scene import load_scene
 
         self.task_id, self.recipe, self.seed, self.agent = task_id, recipe, seed, agent
-        self.task = task = training_task(task_id, recipe.data.task_seed)
+        self.task = task = TaskSet.from_recipe(recipe).task(task_id)
         self.scene = scene = load_scene(task.scene_id)
         self.renderer = Renderer(scene, camera)
         self.frames = RolloutFrames(self.renderer, recipe)

@@ -25,7 +25,8 @@ from .. import __version__
 from ..errors import UserError
 from ..io import atomic_write_json
 from ..recipe import Recipe, first_difference
-from ..sim.scene import BENCHMARK_VERSION, TRAINING_TASKS_VERSION
+from ..sim.levels import get_level
+from ..sim.scene import TRAINING_TASKS_VERSION
 
 SCHEMA_VERSION = 1
 KINDS = ("astar", "dagger")
@@ -59,7 +60,7 @@ def manifest_for(kind: str, recipe: Recipe, tasks: int, extra: dict[str, Any] | 
     return {
         "schema_version": SCHEMA_VERSION,
         "kind": kind,
-        "benchmark": BENCHMARK_VERSION,
+        "benchmark": get_level(recipe.sim.level).benchmark,
         "training_tasks": TRAINING_TASKS_VERSION,
         "recipe_name": recipe.name,
         "data_recipe_hash": data_recipe_hash(recipe),

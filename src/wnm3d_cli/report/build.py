@@ -54,6 +54,7 @@ def _mosaic(run: Path, summary: dict[str, Any], recipe_name: str | None) -> tupl
     """The trajectory mosaic (None when nothing was evaluated) and the notes it gives rise to."""
     from ..recipe import load_recipe
     from ..sim.episodes import official_split
+    from ..sim.levels import level_of_id
     from ..sim.scene import load_scene
     from .trajectories import episode_map, sample_episodes
 
@@ -84,7 +85,8 @@ def _mosaic(run: Path, summary: dict[str, Any], recipe_name: str | None) -> tupl
     rows = []
     for variant, config, split, metrics, folder in picks:
         logged = _episode_rows(folder)
-        episodes = {ep.episode_id: ep for ep in official_split(split)}
+        level = level_of_id(logged[0]["episode_id"]).name if logged else "full"
+        episodes = {ep.episode_id: ep for ep in official_split(split, level)}
         chosen = [r for r in logged if r["episode_id"] in episodes]
         ids = sample_episodes([r["episode_id"] for r in chosen], MOSAIC_EPISODES)
         by_id = {r["episode_id"]: r for r in chosen}

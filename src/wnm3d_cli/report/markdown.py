@@ -12,7 +12,8 @@ from . import paper
 from .summary import BASELINES, CONFIGS, FULL, GRPO_STREAMS, METRICS, RIDGE_RECORDS, SPLITS, VARIANTS
 
 VARIANT_LABEL = {"3d": "WNM-3D", "2d": "WNM-2D"}
-BASELINE_LABEL = {"random": "Random agent", "forward": "Forward agent", "oracle": "Oracle (A* expert)"}
+BASELINE_LABEL = {"random": "Random agent", "forward": "Forward agent", "oracle": "Oracle (A* expert)",
+                  "bc": "BC (same data, same budget)"}
 HEADS = {"TL": "TL", "NE": "NE ↓", "OS": "OS ↑", "SR": "SR ↑", "SPL": "SPL ↑"}
 MISSING = "-"
 CHECK = "✓"
@@ -161,20 +162,23 @@ def render(summary: dict[str, Any], figures: dict[str, str], notes: Sequence[str
     episodes = ", ".join(f"{ep[s]} {s}" for s in SPLITS if ep.get(s) is not None) or "no"
     hashes = ", ".join(f"{group} `{h}`" for group, h in summary["recipe_hashes"].items()) or "no evaluation yet"
     hashes = f"hashes: {hashes}" if summary["recipe_hashes"] else hashes
+    level = summary.get("level")
+    on = f" on the `{level}` level" if level else ""
     lines = [
         f"# wnm3d report: recipe `{recipe}`",
         "",
         f"Recipe `{recipe}` ({hashes}), evaluation seed {summary['seed'] or '-'}, "
-        f"{episodes} episodes of the frozen `homes` splits, closed loop with receding-horizon replanning. "
+        f"{episodes} episodes of the frozen `homes` splits{on} (`sim/levels.py`), closed loop with "
+        "receding-horizon replanning. "
         "TL and NE are in metres, OS, SR and SPL in percent; `-` marks a piece not run yet. "
         "*Italic* rows are the paper's GN-Bench numbers (Tables 1 and 2 of the paper), for reference only: "
         "another benchmark at another model scale.",
         "",
-        "## Table 1: closed-loop navigation",
+        f"## Table 1: closed-loop navigation{on}",
         "",
         *table1(summary),
         "",
-        "## Table 2: training-stage ablation",
+        f"## Table 2: training-stage ablation{on}",
         "",
         *table2(summary),
         "",

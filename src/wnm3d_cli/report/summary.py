@@ -24,7 +24,7 @@ from . import paper
 FORMAT = "wnm3d-report/1"
 VARIANTS = ("3d", "2d")
 SPLITS = ("seen", "unseen")
-BASELINES = ("random", "forward", "oracle")
+BASELINES = ("random", "forward", "oracle", "bc")  # bc: the behaviour-cloning baseline, a checkpoint of its own
 METRICS = ("TL", "NE", "OS", "SR", "SPL")
 
 
@@ -171,11 +171,14 @@ def _encoder(ckpt: Path, name: str) -> dict[str, float | None] | None:
     return {k: _finite(scores.get(k)) for k in ENCODER_KEYS[name]}
 
 
-def _recipe_identity(run: Path) -> tuple[str | None, dict[str, str], int | None, list[str]]:
-    """Recipe name, recipe hash per variant ("agents" for the baselines) and seed named by the
-    evaluation folders, and any disagreement. The variant is part of a recipe's hash, so the two
-    variants' evaluations legitimately carry two hashes."""
-    names, seeds = set(), set()
+def _recipe_identity(run: Path) -> tuple[str | None, dict[str, str], int | None, str | None, list[str]]:
+    """Recipe name, recipe hash per variant ("agents" for the baselines), seed and benchmark level
+    named by the evaluation folders, and any disagreement. The variant is part of a recipe's hash,
+    so the two variants' evaluations legitimately carry two hashes."""
+    from ..sim.levels import LEVELS
+
+    by_benchmark = {level.benchmark: name for name, level in LEVELS.items()}
+    names, seeds, levels = set(), set(), set()
     hashes: dict[str, set[str]] = {}
     for run_file in sorted((run / "results").glob("**/run.json")):
         doc = _read_json(run_file)
@@ -183,10 +186,13 @@ def _recipe_identity(run: Path) -> tuple[str | None, dict[str, str], int | None,
             continue
         names.add(str(doc.get("recipe")))
         policy = doc.get("policy")
-        group = str(policy.get("variant")) if isinstance(policy, dict) else "agents"
+        # the bc baseline is a checkpoint, but one without a variant, run under the agents' recipe
+        group = str(policy.get("variant")) if isinstance(policy, dict) and doc.get("agent") != "bc" else "agents"
         hashes.setdefault(group, set()).add(str(doc.get("recipe_hash")))
         if isinstance(doc.get("seed"), int):
             seeds.add(doc["seed"])
+        if isinstance(doc.get("benchmark"), str):
+            levels.add(by_benchmark.get(doc["benchmark"], doc["benchmark"]))
     issues = []
     if len(names) > 1:
         issues.append(f"the evaluations name {len(names)} recipes: {', '.join(sorted(names))}")
@@ -195,8 +201,11 @@ def _recipe_identity(run: Path) -> tuple[str | None, dict[str, str], int | None,
             issues.append(f"the {group} evaluations were made under {len(hashes[group])} different recipe hashes")
     if len(seeds) > 1:
         issues.append(f"the evaluations used {len(seeds)} different seeds: {sorted(seeds)}")
+    if len(levels) > 1:
+        issues.append(f"the evaluations ran on {len(levels)} benchmark levels: {', '.join(sorted(levels))}")
     by_group = {g: min(h) for g, h in sorted(hashes.items())}
-    return (min(names) if names else None, by_group, min(seeds) if seeds else None, issues)
+    return (min(names) if names else None, by_group, min(seeds) if seeds else None,
+            min(levels) if levels else None, issues)
 
 
 def collect(run_dir: str | Path) -> dict[str, Any]:
@@ -205,7 +214,7 @@ def collect(run_dir: str | Path) -> dict[str, Any]:
     if not run.is_dir():
         raise UserError(f"run folder not found: {run}")
     results, ckpt = run / "results", run / "ckpt"
-    name, recipe_hashes, seed, issues = _recipe_identity(run)
+    name, recipe_hashes, seed, level, issues = _recipe_identity(run)
     baselines = {a: {s: read_metrics(results / "baselines" / a / s) for s in SPLITS} for a in BASELINES}
     methods = {v: {c.name: {s: read_metrics(results / v / c.name / s) for s in SPLITS} for c in CONFIGS}
                for v in VARIANTS}
@@ -232,6 +241,7 @@ def collect(run_dir: str | Path) -> dict[str, Any]:
         "recipe": name,
         "recipe_hashes": recipe_hashes,
         "seed": seed,
+        "level": level,
         "episodes": episodes,
         "baselines": baselines,
         "methods": methods,

@@ -1,10 +1,17 @@
-"""Built-in agents: the privileged expert (an upper bound) and two blind baselines (lower bounds).
+"""Built-in agents: the privileged expert (an upper bound), two blind baselines (lower bounds)
+and the behaviour-cloning baseline (the calibration of the world model).
 
-None of them reads frames, so evaluating them never renders. `build_agent` is the one place that
-turns an ``--agent`` name into an agent, the learned policy (``--policy CKPT``) included.
+The built-in three never read frames, so evaluating them never renders; the bc agent reads its
+history views as the learned policy does. `build_agent` is the one place that turns an
+``--agent`` name into an agent, the learned policy and the bc agent (``--policy CKPT``) included.
 """
 
 from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -16,6 +23,7 @@ from .harness import HORIZON, Observation
 
 AGENTS = ("oracle", "forward", "random")
 POLICY_AGENT = "policy"  # the learned policy: `--policy CKPT` rather than an --agent name
+BC_AGENT = "bc"  # the behaviour-cloning baseline: `--policy CKPT` with a checkpoint of `wnm3d bc-train`
 
 
 class OracleAgent:
@@ -93,6 +101,7 @@ def build_agent(name: str, recipe: Recipe, *, policy=None, seed: int | None = No
     ``"policy"`` is the world-action model of ``policy`` (a checked
     :class:`~wnm3d_cli.rollout.policy.PolicySpec`), sampling with inference ``seed`` (default: the
     recipe's ``eval.seed``) on ``device``, keeping the plans of the ``record`` episode ids (videos).
+    ``"bc"`` is the behaviour-cloning network of ``policy`` (a checked :class:`BcSpec`) on ``device``.
     """
     if name == POLICY_AGENT:
         if policy is None:
@@ -100,6 +109,10 @@ def build_agent(name: str, recipe: Recipe, *, policy=None, seed: int | None = No
         from .policy import load_policy_agent
 
         return load_policy_agent(policy, recipe.eval.seed if seed is None else seed, device, record)
+    if name == BC_AGENT:
+        if not isinstance(policy, BcSpec):
+            raise UserError("the bc agent needs a bc checkpoint (--policy CKPT from `wnm3d bc-train`)")
+        return BcAgent.load(policy, device)
     if name == "oracle":
         return OracleAgent(recipe.expert, recipe.sim.agent_dilation_px)
     if name == "forward":
@@ -107,3 +120,195 @@ def build_agent(name: str, recipe: Recipe, *, policy=None, seed: int | None = No
     if name == "random":
         return RandomAgent(recipe.expert.action_spacing_m, recipe.eval.execute_actions)
     raise UserError(f"unknown agent {name!r}; expected one of {', '.join(AGENTS)}")
+
+
+# ---- the behaviour-cloning baseline -----------------------------------------------------------
+
+
+def checkpoint_kind(config: dict[str, Any]) -> str:
+    """What a checkpoint's config.json says it holds: ``bc``, a pretrained encoder's module name,
+    or ``world-action`` (Stage I-III checkpoints name no model: they came first)."""
+    from ..models.bc import MODEL_NAME
+
+    if config.get("model") == MODEL_NAME:
+        return MODEL_NAME
+    if config.get("module"):
+        return f"pretrained {config['module']}"
+    return "world-action"
+
+
+def is_bc_checkpoint(path: str | Path) -> bool:
+    """Whether ``--policy path`` names a bc checkpoint (reads config.json only)."""
+    from ..train.checkpoint import open_checkpoint
+
+    return checkpoint_kind(open_checkpoint(path).config) == BC_AGENT
+
+
+def bc_view(recipe: Recipe) -> dict[str, Any]:
+    """What a bc checkpoint's weights and inputs depend on: another value here means another network."""
+    from dataclasses import asdict
+
+    bc, m = asdict(recipe.bc), recipe.model
+    arch = {k: bc[k] for k in ("views", "height", "width", "channels", "strides", "feature_width", "embed_width",
+                               "film", "hidden")}
+    return {"bc": arch, "frames": [recipe.sim.height, recipe.sim.width],
+            "actions": [m.actions_per_block, m.action_dims, m.action_scale, m.action_width],
+            "tokenizer": [m.context.vocab_size, m.dit.text_len]}
+
+
+@dataclass(frozen=True)
+class BcSpec:
+    """A bc checkpoint validated against the evaluation's recipe, before any weight is loaded."""
+
+    path: Path
+    recipe: Recipe  # the recipe the agent runs under (the caller's, if compatible, else the checkpoint's)
+    checkpoint_recipe: Recipe
+    config: dict[str, Any]
+    config_sha256: str
+
+    @property
+    def identity(self) -> dict[str, Any]:
+        """What names the checkpoint in a results folder's key (run.json)."""
+        return {
+            "path": str(self.path),
+            "model": BC_AGENT,
+            "recipe_hash": self.config.get("recipe_hash"),
+            "step": self.config.get("step"),
+            "config_sha256": self.config_sha256,
+        }
+
+
+def inspect_bc(path: str | Path, recipe: Recipe | None = None) -> BcSpec:
+    """Open and check a bc checkpoint; a missing, foreign (world-action, encoder) or mismatched one is a UserError.
+
+    ``recipe``, when given, must agree with the checkpoint's on everything the network depends on
+    (:func:`bc_view`) and then supplies the evaluation settings and ``bc.stop_threshold``.
+    """
+    from ..recipe import first_difference
+    from ..train.checkpoint import open_checkpoint
+
+    what = f"--policy {path}"
+    ckpt = open_checkpoint(path)
+    kind = checkpoint_kind(ckpt.config)
+    if kind != BC_AGENT:
+        raise UserError(f"{what} is a {kind} checkpoint, not a bc checkpoint (from `wnm3d bc-train`)")
+    try:
+        ckpt_recipe = ckpt.recipe()
+    except UserError as exc:
+        raise UserError(f"{what}: its recipe.toml is invalid ({exc})") from None
+    except (OSError, ValueError) as exc:
+        raise UserError(f"{what}: its recipe.toml is unreadable ({exc})") from None
+    if recipe is not None and bc_view(recipe) != bc_view(ckpt_recipe):
+        raise UserError(f"{what} was trained under another recipe ({first_difference(bc_view(ckpt_recipe), bc_view(recipe))})")
+    recipe = recipe if recipe is not None else ckpt_recipe
+    m = recipe.model
+    # the agent returns its N_a actions padded with zero rows; an executed zero row would be a STOP
+    if recipe.eval.execute_actions > m.actions_per_block:
+        raise UserError(f"{what}: eval.execute_actions ({recipe.eval.execute_actions}) exceeds the "
+                        f"{m.actions_per_block} actions the bc head predicts")
+    from ..data.normalize import ActionNormalizer
+
+    normalizer = ActionNormalizer.from_dict(ckpt.action_stats())
+    if normalizer.dims != m.action_dims:
+        raise UserError(f"{what}: action_stats.json has {normalizer.dims} dims, the model {m.action_dims}")
+    digest = hashlib.sha256((ckpt.path / "config.json").read_bytes()).hexdigest()[:16]
+    return BcSpec(ckpt.path.resolve(), recipe, ckpt_recipe, dict(ckpt.config), digest)
+
+
+class BcAgent:
+    """The bc network as an agent: one instance serves a whole batch of episodes (it keeps no
+    per-episode state), so :meth:`act_batch` predicts a round in one forward pass.
+
+    It sees what training showed it: ``bc.views`` frames of its own trajectory at
+    ``history_indices(t, views)``, area-downsampled as the training frames were, and the
+    instruction through the same tokenizer. When the stop head's probability exceeds
+    ``bc.stop_threshold`` it returns zero motion, so the harness's STOP rule (a block shorter than
+    ``eval.stop_translation_m``) ends the episode; otherwise the decoded first block, padded with
+    zero rows to HORIZON (never executed: ``execute_actions <= N_a``, see :func:`inspect_bc`).
+    """
+
+    name = BC_AGENT
+
+    def __init__(self, model, normalizer, recipe: Recipe, device, spec: BcSpec | None = None):
+        import torch
+
+        from ..models.bc import tokenizer_for
+
+        self.model = model.eval()
+        self.normalizer = normalizer
+        self.recipe = recipe
+        self.device = torch.device(device)
+        self.spec = spec
+        self.tokenizer = tokenizer_for(recipe)
+
+    @classmethod
+    def load(cls, spec: BcSpec, device=None) -> "BcAgent":
+        import torch
+
+        from ..data.normalize import ActionNormalizer
+        from ..models.bc import build_bc_model
+        from ..train.checkpoint import open_checkpoint
+
+        device = torch.device(device if device is not None else ("cuda" if torch.cuda.is_available() else "cpu"))
+        ckpt = open_checkpoint(spec.path)
+        model = build_bc_model(spec.checkpoint_recipe, seed=0)
+        try:
+            model.load_state_dict(ckpt.state_dict(), strict=True)
+        except RuntimeError as exc:
+            raise UserError(f"--policy {spec.path} does not fit its own recipe ({str(exc).splitlines()[0]})") from None
+        return cls(model.to(device), ActionNormalizer.from_dict(ckpt.action_stats()), spec.recipe, device, spec)
+
+    def reset(self, episode: Episode, scene: Scene, rng: np.random.Generator) -> None:
+        pass
+
+    def views(self, observation: Observation) -> np.ndarray:
+        """uint8 (views, h, w, 3): the history frames at this step, at the bc view size."""
+        from ..data.loader import history_indices
+        from ..models.bc import area_downsample
+
+        bc = self.recipe.bc
+        frames = observation.frames.get(history_indices(len(observation.frames) - 1, bc.views))
+        return area_downsample(frames, bc.height, bc.width)
+
+    def predict(self, views: np.ndarray, instructions: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+        """(normalised first blocks (n, N_a, dims), stop probabilities (n,)) of views (n, K, h, w, 3).
+
+        Each row runs in a batch of its own beside a copy of itself: CPU kernels pick their blocking
+        by the batch size, and this network's rows round differently (~1e-8) in batches of 1-5
+        than in larger ones, so a row's prediction would depend on how many episodes share its
+        round. Paired, it depends on the row alone, and batched, resumed and sharded evaluations
+        agree exactly. The network is small next to rendering the views it reads.
+        """
+        import torch
+
+        ids, mask = self.tokenizer(list(instructions))
+        views = torch.from_numpy(np.ascontiguousarray(views))
+        actions, stop = [], []
+        with torch.inference_mode():
+            for i in range(len(views)):
+                pair = [i, i]
+                a, s = self.model(views[pair].to(self.device), ids[pair].to(self.device), mask[pair].to(self.device))
+                actions.append(a[0].float().cpu().numpy())
+                stop.append(float(torch.sigmoid(s[0].float())))
+        m = self.recipe.model
+        return (np.stack(actions) if actions else np.zeros((0, m.actions_per_block, m.action_dims), np.float32),
+                np.asarray(stop, dtype=np.float64))
+
+    def act(self, observation: Observation) -> np.ndarray:
+        return self.act_batch([observation])[0]
+
+    def act_batch(self, observations: Sequence[Observation]) -> list[np.ndarray]:
+        from .policy import decode_actions
+
+        if not observations:
+            return []
+        views = np.stack([self.views(o) for o in observations])
+        normalized, stop = self.predict(views, [o.instruction for o in observations])
+        physical = decode_actions(self.normalizer, normalized)
+        out = []
+        for block, p in zip(physical, stop):
+            actions = np.zeros((HORIZON, 3))
+            if p <= self.recipe.bc.stop_threshold:
+                actions[: len(block)] = block
+            out.append(actions)
+        return out

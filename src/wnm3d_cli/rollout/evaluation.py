@@ -30,11 +30,13 @@ from ..errors import UserError
 from ..io import atomic_write_json, remove_stale_temporaries
 from ..recipe import Recipe
 from ..sim.episodes import SPLITS, Episode, official_split, split_checksum
-from ..sim.scene import BENCHMARK_VERSION, load_scene
+from ..sim.levels import get_level
+from ..sim.scene import load_scene
 from .batched import RunStats, run_batched
 from .harness import EpisodeLog
 
 if TYPE_CHECKING:
+    from .agents import BcSpec
     from .policy import PolicyAgent, PolicySpec
 
 RUN_FILE = "run.json"
@@ -57,19 +59,20 @@ class EvalPlan:
     episodes: tuple[Episode, ...]  # the requested prefix of the split
     shard_index: int = 0
     num_shards: int = 1
-    policy: "PolicySpec | None" = None  # the checkpoint, when agent is the learned policy
+    policy: "PolicySpec | BcSpec | None" = None  # the checkpoint, when agent is the learned policy or bc
     batch_size: int = DEFAULT_BATCH  # episodes stepped together (one policy call per round)
     plots: int = 0  # episodes drawn on the map once the request is complete
     video: bool = False  # MP4s of the plotted episodes this call runs (policy only)
     device: str | None = None  # the policy's torch device (default: CUDA if present, else CPU)
+    level: str = "full"  # the benchmark level whose frozen split this is (any policy runs on any level)
 
     @property
     def key(self) -> dict[str, Any]:
         key = {
-            "benchmark": BENCHMARK_VERSION,
+            "benchmark": get_level(self.level).benchmark,
             "agent": self.agent,
             "split": self.split,
-            "split_checksum": split_checksum(self.split),
+            "split_checksum": split_checksum(self.split, self.level),
             "seed": self.seed,
             "recipe": self.recipe.name,
             "recipe_hash": self.recipe.hash,
@@ -106,20 +109,26 @@ class EvalResult:
 
 def plan_evaluation(out: str | Path, agent: str, split: str, seed: int, recipe: Recipe,
                     episodes: int | None = None, shard_index: int = 0, num_shards: int = 1, *,
-                    policy: "PolicySpec | None" = None, batch_size: int = DEFAULT_BATCH, plots: int = 0,
-                    video: bool = False, device: str | None = None) -> EvalPlan:
+                    policy: "PolicySpec | BcSpec | None" = None, batch_size: int = DEFAULT_BATCH, plots: int = 0,
+                    video: bool = False, device: str | None = None, level: str | None = None) -> EvalPlan:
     """Check a request and the output folder; raises UserError (writing nothing) when either is bad.
 
+    ``level`` chooses the benchmark level's frozen split (default: the recipe's ``sim.level``).
+
     For the learned policy pass ``agent="policy"`` and the checked ``policy`` spec
-    (:func:`~wnm3d_cli.rollout.policy.inspect_policy`); ``recipe`` is then ``policy.recipe``.
+    (:func:`~wnm3d_cli.rollout.policy.inspect_policy`), for the behaviour-cloning baseline
+    ``agent="bc"`` and :func:`~wnm3d_cli.rollout.agents.inspect_bc`'s; ``recipe`` is then ``policy.recipe``.
     """
-    from .agents import AGENTS, POLICY_AGENT
+    from .agents import AGENTS, BC_AGENT, POLICY_AGENT, BcSpec
 
     if split not in SPLITS:
         raise UserError(f"unknown split {split!r}; expected one of {', '.join(SPLITS)}")
-    if agent == POLICY_AGENT:
+    if agent in (POLICY_AGENT, BC_AGENT):
         if policy is None:
-            raise UserError("the policy agent needs a checkpoint (--policy CKPT)")
+            raise UserError(f"the {agent} agent needs a checkpoint (--policy CKPT)")
+        if isinstance(policy, BcSpec) != (agent == BC_AGENT):
+            held = "a bc" if isinstance(policy, BcSpec) else "a world-action"
+            raise UserError(f"the {agent} agent cannot run {held} checkpoint ({policy.path})")
     elif agent not in AGENTS:
         raise UserError(f"unknown agent {agent!r}; expected one of {', '.join(AGENTS)}")
     elif policy is not None:
@@ -130,11 +139,12 @@ def plan_evaluation(out: str | Path, agent: str, split: str, seed: int, recipe: 
         raise UserError(f"--batch-size must be at least 1, got {batch_size}")
     if plots < 0:
         raise UserError(f"--plots must be at least 0, got {plots}")
-    if video and policy is None:
-        raise UserError("--video needs a learned policy (--policy CKPT): only it predicts future frames")
+    if video and agent != POLICY_AGENT:
+        raise UserError("--video needs a world-action policy (--policy CKPT): only it predicts future frames")
     if video and plots == 0:
         raise UserError("--video films the plotted episodes; give --plots N with N > 0")
-    available = official_split(split)
+    level = recipe.sim.level if level is None else get_level(level).name
+    available = official_split(split, level)
     if episodes is None:
         episodes = recipe.eval.seen_episodes if split == "seen" else recipe.eval.unseen_episodes
     if episodes < 1:
@@ -146,7 +156,7 @@ def plan_evaluation(out: str | Path, agent: str, split: str, seed: int, recipe: 
     if not 0 <= shard_index < num_shards:
         raise UserError(f"--shard-index must be in [0, {num_shards}), got {shard_index}")
     plan = EvalPlan(Path(out), agent, split, seed, recipe, tuple(available[:episodes]), shard_index, num_shards,
-                    policy, batch_size, plots, video, device)
+                    policy, batch_size, plots, video, device, level)
     _check_folder(plan)
     return plan
 
@@ -232,8 +242,11 @@ def aggregate_rows(rows: list[dict[str, Any]]) -> dict[str, Any]:
 
 def _agent_source(plan: EvalPlan, todo: list[Episode]):
     """(agent_for, shared policy agent or None) for this call's episodes; loads weights, writes nothing."""
-    from .agents import POLICY_AGENT, build_agent
+    from .agents import BC_AGENT, POLICY_AGENT, build_agent
 
+    if plan.agent == BC_AGENT:  # one network for the whole batch, as the policy; it films nothing
+        bc = build_agent(BC_AGENT, plan.recipe, policy=plan.policy, device=plan.device)
+        return (lambda episode: bc), None
     if plan.agent != POLICY_AGENT:
         return (lambda episode: build_agent(plan.agent, plan.recipe)), None
     filmed = tuple(sorted(set(plan.sample()) & {ep.episode_id for ep in todo})) if plan.video else ()

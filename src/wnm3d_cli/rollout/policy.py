@@ -76,13 +76,11 @@ def inspect_policy(path: str | Path, recipe: Recipe | None = None, variant: str 
     size) and then supplies the evaluation and sampling settings; otherwise the checkpoint's recipe
     is used whole.
     """
-    from ..train.checkpoint import open_checkpoint
-    from ..train.checkpoint import check_compatible
+    from ..train.checkpoint import check_compatible, open_checkpoint, require_world_model
 
     what = f"--policy {path}"
     ckpt = open_checkpoint(path)
-    if ckpt.config.get("module"):
-        raise UserError(f"{what} is a pretrained {ckpt.config['module']} checkpoint, not a world-action policy")
+    require_world_model(ckpt, what)
     try:
         ckpt_recipe = ckpt.recipe()
     except UserError as exc:

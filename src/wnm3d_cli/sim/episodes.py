@@ -2,25 +2,26 @@
 
 An episode is a start pose, a goal, the geodesic start-goal distance and an instruction; the
 route is not stored but recomputed by the deterministic expert (:meth:`Episode.plan`). Every
-episode is a pure function of (benchmark version, namespace, index) through a hashed seed, so a
-split can be regenerated row for row; the official files under ``splits/`` are nevertheless
-frozen and checksummed, so that a change anywhere upstream (scene generator, expert, instruction
-wording) shows up as a failing checksum instead of silently moving the benchmark.
+episode is a pure function of (level, namespace, index) through a hashed seed, so a split can be
+regenerated row for row; the official files under ``splits/`` are nevertheless frozen and
+checksummed, so that a change anywhere upstream (scene generator, expert, instruction wording)
+shows up as a failing checksum instead of silently moving the benchmark. Each level
+(:mod:`~wnm3d_cli.sim.levels`) has its own files, seeds and id prefix.
 
-Lengths: each index aims at a target geodesic length from a golden-ratio sequence over
-[4, 15] m, so every prefix of a split (the first 8, 100 or 1000 episodes) spreads evenly from a
-few metres to about 15 m, like Room-to-Room paths; the minimum stays clearly above the 3 m
-success distance.
+Lengths: each index aims at a target geodesic length from a golden-ratio sequence over the
+level's range ([4, 15] m on `full`), so every prefix of a split (the first 8, 100 or 1000
+episodes) spreads evenly over it, like Room-to-Room paths; the minimum stays clearly above the
+3 m success distance. A level with a door limit also fixes each index's door count (0 or 1) by a
+second low-discrepancy sequence, and starts the route in the goal's room or a neighbouring one.
 
-Training tasks (:func:`training_task`) come in groups of `TRAIN_GOAL_GROUP` consecutive indices
-that share a scene and a sequence of candidate goals. A task tries `WINDOWS_PER_GOAL` ever wider
-length windows around its target on a goal before it moves on to the next goal of the sequence.
-A goal's geodesic field -- one any-angle sweep, once the dominant cost of collecting a
-demonstration -- then serves the whole group (0.19 sweeps per task, against 1.3 with a goal of its
-own per task and a window per goal), while each task keeps its own target length, start, heading and
-instruction. Groups visit the seen scenes in cycles of a seeded permutation, so every scene gets a
-group before any gets a second. The official splits keep one goal per episode
-(:func:`sample_episode`, frozen).
+Training tasks (:func:`training_task`) come in groups of `goal_group` consecutive indices (the
+recipe's ``data.goal_group``) that share a scene and a sequence of candidate goals. A task tries
+the level's `windows_per_goal` ever wider length windows around its target on a goal before it
+moves on to the next goal of the sequence. A goal's geodesic field -- one any-angle sweep, once
+the dominant cost of collecting a demonstration -- then serves the whole group, while each task
+keeps its own target length, start, heading and instruction. Groups visit the seen scenes in
+cycles of a seeded permutation, so every scene gets a group before any gets a second. The
+official splits keep one goal per episode (:func:`sample_episode`, frozen).
 """
 
 from __future__ import annotations
@@ -46,30 +47,20 @@ from ..errors import UserError
 from ..recipe import ExpertConfig
 from .draws import choice_table, draw
 from .geometry import pixel_to_world
-from .instructions import generate_instruction
-from .scene import AGENT_DILATION_PX, BENCHMARK_VERSION, SCENE_SETS, Scene, load_scene, scene_ids
+from .instructions import describe_route, render_goal_instruction, render_instruction
+from .levels import DEFAULT_LEVEL, Level, get_level, level_of_id
+from .scene import AGENT_DILATION_PX, SCENE_SETS, Scene, load_scene, scene_ids
 
 if TYPE_CHECKING:  # the expert imports the simulator, not the other way round at import time
     from ..expert import ExpertPlan
 
-SPLITS = {"seen": ("seen", 1000), "unseen": ("unseen", 5000)}  # split -> (scene set, episodes)
+SPLITS = ("seen", "unseen")  # each on the scene set of its name; episode counts are the level's
 TRAIN_SPLIT = "train"
-LENGTH_RANGE_M = (4.0, 15.0)
 LENGTH_WINDOW_M = 0.6  # accept goals this close to the target length (widened on retries)
 GOAL_LANDMARK_M = 1.2  # goals this close to a landmark are preferred (the stop can be described)
 LANDMARK_PREFERENCE = 6.0  # sampling weight of such goals relative to others
 ATTEMPTS = 24
 COINCIDE_M = 1.0  # a training task this close (start and goal) to an evaluation episode coincides
-# consecutive training tasks sharing a scene and a goal sequence: larger groups sweep less (one
-# field serves more tasks) but repeat goals more and, in a small task set, reach fewer scenes
-# (the first 120 * G tasks visit every seen scene once per G-task group). 6 keeps the cpu
-# recipe's 800 tasks on all 120 seen scenes; 8 would leave 20 of them unseen in training.
-TRAIN_GOAL_GROUP = 6
-# length windows a task tries on one goal before the next (each new goal costs a sweep). Against
-# one window per goal (with groups of 4), on the first 1200 tasks: 0.19 instead of 0.44 sweeps per
-# task, the median miss of the target length 0.34 m (0.33), the 4-12 m bins within 10 % of their
-# counts, 12-15 m holding 227 tasks instead of 274 (long targets take what the first goal offers)
-WINDOWS_PER_GOAL = 6
 # a change to the training-task sampler below redraws every task: bump scene.TRAINING_TASKS_VERSION
 _REDRAWS_PER_GOAL = 4  # coincidence redraws of a training task before it moves on to the next goal
 _GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
@@ -92,6 +83,10 @@ class Episode:
 
     def scene(self) -> Scene:
         return load_scene(self.scene_id)
+
+    @property
+    def level(self) -> Level:
+        return level_of_id(self.scene_id)
 
     def plan(self, cfg: ExpertConfig | None = None) -> "ExpertPlan":
         """The expert route of this episode, recomputed (and cached) from the start pose."""
@@ -153,28 +148,49 @@ def _remember_plan(episode: Episode, cfg: ExpertConfig, plan: "ExpertPlan") -> N
 # generation
 
 
-def _seed(namespace: str, index: int, attempt: int = 0) -> int:
-    digest = hashlib.sha256(f"{BENCHMARK_VERSION}/episodes/{namespace}/{index}/{attempt}".encode()).digest()
+def _seed(level: Level, namespace: str, index: int, attempt: int = 0) -> int:
+    digest = hashlib.sha256(f"{level.benchmark}/episodes/{namespace}/{index}/{attempt}".encode()).digest()
     return int.from_bytes(digest[:8], "little")
 
 
-def target_length(index: int) -> float:
-    """The geodesic length episode `index` aims at: a low-discrepancy sweep of LENGTH_RANGE_M."""
-    lo, hi = LENGTH_RANGE_M
+def target_length(index: int, level: Level | None = None) -> float:
+    """The geodesic length episode `index` aims at: a low-discrepancy sweep of the level's range."""
+    lo, hi = (level or get_level(DEFAULT_LEVEL)).length_range_m
     return lo + (hi - lo) * ((0.5 + index * _GOLDEN) % 1.0)
 
 
 @functools.lru_cache(maxsize=256)
 def _candidates(scene_id: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Free cells (rows, cols) of the execution map inside rooms, their world centres, and the
-    goal-sampling table of their weights (`draws.choice_table`)."""
+    goal-sampling table of their weights (`draws.choice_table`).
+
+    On a level with `goals_at_landmarks`, only cells within GOAL_LANDMARK_M of a landmark of their
+    own room can be goals, so that every goal is "the <landmark> in the <room>"."""
     scene = load_scene(scene_id)
     free = ~scene.dilated_occupancy(AGENT_DILATION_PX) & (scene.room_map >= 0)
     rc = np.argwhere(free)
-    near = ndimage.distance_transform_edt(scene.landmark_map < 0) * scene.resolution <= GOAL_LANDMARK_M
-    weight = np.where(near[rc[:, 0], rc[:, 1]], LANDMARK_PREFERENCE, 1.0)
     xy = pixel_to_world(rc, scene.resolution)
+    if scene.level.goals_at_landmarks:
+        near = np.zeros(len(rc), dtype=bool)
+        rooms = scene.room_map[rc[:, 0], rc[:, 1]]
+        for room in range(len(scene.rooms)):
+            own = np.isin(scene.landmark_map, [lm.index for lm in scene.landmarks if lm.room == room])
+            if own.any():
+                close = ndimage.distance_transform_edt(~own) * scene.resolution <= GOAL_LANDMARK_M
+                near |= (rooms == room) & close[rc[:, 0], rc[:, 1]]
+        weight = near.astype(np.float64)
+    else:
+        near = ndimage.distance_transform_edt(scene.landmark_map < 0) * scene.resolution <= GOAL_LANDMARK_M
+        weight = np.where(near[rc[:, 0], rc[:, 1]], LANDMARK_PREFERENCE, 1.0)
     return rc, xy, choice_table(weight / weight.sum())
+
+
+@functools.lru_cache(maxsize=256)
+def _candidate_rooms(scene_id: str) -> np.ndarray:
+    """The room of every sampling candidate (for the door limits of a level)."""
+    scene = load_scene(scene_id)
+    rc, _, _ = _candidates(scene_id)
+    return scene.room_map[rc[:, 0], rc[:, 1]].astype(np.int64)
 
 
 def _draw_goal(scene_id: str, rng: np.random.Generator) -> tuple:
@@ -194,13 +210,15 @@ def sample_episode(scene_id: str, split: str, episode_id: str, namespace: str, i
                    attempt: int = 0) -> Episode:
     """The episode of a (namespace, index) seed in `scene_id`; deterministic, independent of order."""
     scene = load_scene(scene_id)
-    target = target_length(index)
-    rng = np.random.default_rng(_seed(namespace, index, attempt))
+    level = scene.level
+    target = target_length(index, level)
+    rng = np.random.default_rng(_seed(level, namespace, index, attempt))
     for trial in range(ATTEMPTS):
         # the goal first (preferring cells by a landmark), then a start at the target distance from it:
         # one geodesic sweep per trial, and it is the very field the metrics measure NE and SPL with
         goal = _draw_goal(scene_id, rng)
-        episode = _try_start(scene, split, episode_id, goal, target, _window(trial), rng)
+        episode = _try_start(scene, split, episode_id, goal, target, _window(trial), rng,
+                             doors=level.doors_for(index, trial))
         if episode is not None:
             return episode
     raise RuntimeError(f"no episode found for {namespace}/{index} in {scene_id} after {ATTEMPTS} trials")
@@ -214,18 +232,24 @@ _COINCIDENT = "coincident"  # _try_start's answer for a start-goal pair too clos
 
 
 def _try_start(scene: Scene, split: str, episode_id: str, goal: tuple, target: float, window: float,
-               rng: np.random.Generator, avoid: Sequence[Episode] = ()) -> Episode | str | None:
+               rng: np.random.Generator, avoid: Sequence[Episode] = (), doors: tuple[int, ...] | None = None
+               ) -> Episode | str | None:
     """A start at about `target` metres from `goal`, planned and described; None when there is none.
 
     Draws from `rng` only once the goal has floor at the target length (the frozen splits rely on
     this order of draws). A pair that `coincides` with an episode of `avoid` is answered with
-    `_COINCIDENT` before any planning."""
+    `_COINCIDENT` before any planning. With `doors` (the allowed counts, of 0 and 1) the start lies
+    in the goal's room or a room one door away, and a route that crosses another number of doors
+    is refused."""
     from ..expert import Unreachable, plan_expert
 
-    lo, hi = LENGTH_RANGE_M
+    level = scene.level
+    lo, hi = level.length_range_m
     _, xy, _ = _candidates(scene.scene_id)
     field, to_goal = _goal_distances(scene, goal)
     choices = _band(to_goal, float(target), float(window), lo + 0.1, hi - 0.1)
+    if doors is not None and len(choices):
+        choices = choices[np.isin(_candidate_rooms(scene.scene_id)[choices], _rooms_within(scene, goal, doors))]
     if not len(choices):
         return None
     start = _round_pose(xy[int(choices[int(rng.integers(len(choices)))])], rng.uniform(-np.pi, np.pi))
@@ -241,10 +265,21 @@ def _try_start(scene: Scene, split: str, episode_id: str, goal: tuple, target: f
         plan = plan_expert(scene, start[:2], goal, cfg, start_yaw=start[2])
     except Unreachable:
         return None
-    instruction = generate_instruction(scene, plan.route, start[2], rng)
+    events = describe_route(scene, plan.route, start[2])
+    if doors is not None and sum(e.kind == "door" for e in events) not in doors:
+        return None  # the route leaves the rooms its start was drawn from (around a wall)
+    render = render_goal_instruction if level.instruction == "goal" else render_instruction
+    instruction = render(scene, events, rng)
     episode = Episode(episode_id, split, scene.scene_id, start, goal, round(geodesic, 3), instruction)  # type: ignore[arg-type]
     _remember_plan(episode, cfg, plan)  # Episode.plan() would recompute exactly this
     return episode
+
+
+def _rooms_within(scene: Scene, goal: tuple, doors: tuple[int, ...]) -> list[int]:
+    """The rooms that many doors (0 or 1) from the goal's room."""
+    room = scene.room_at(*goal)
+    near = {b for d in scene.doors for a, b in (d.rooms, d.rooms[::-1]) if a == room} if 1 in doors else set()
+    return sorted(near | ({room} if 0 in doors else set()))
 
 
 @njit(cache=True, nogil=True)
@@ -288,21 +323,23 @@ def _goal_distances(scene: Scene, goal: tuple):
     return field, to_goal
 
 
-def generate_episode(split: str, index: int) -> Episode:
+def generate_episode(split: str, index: int, level: str = DEFAULT_LEVEL) -> Episode:
     """Episode `index` of an official split, exactly as stored in the frozen file."""
-    scene_set, count = _split_spec(split)
-    ids = scene_ids(scene_set)
-    return sample_episode(ids[index % len(ids)], split, episode_id(split, index), f"split/{split}", index)
+    split_count(split, level)
+    ids = scene_ids(split, level)
+    return sample_episode(ids[index % len(ids)], split, episode_id(split, index, level), f"split/{split}", index)
 
 
-def episode_id(split: str, index: int) -> str:
-    return f"{split}-{index:05d}"
+def episode_id(split: str, index: int, level: str = DEFAULT_LEVEL) -> str:
+    return f"{get_level(level).id_prefix}{split}-{index:05d}"
 
 
-def _split_spec(split: str) -> tuple[str, int]:
-    if split not in SPLITS:
-        raise UserError(f"unknown split {split!r}; expected one of {sorted(SPLITS)}")
-    return SPLITS[split]
+def split_count(split: str, level: str = DEFAULT_LEVEL) -> int:
+    """How many episodes the frozen `split` of `level` holds."""
+    counts = dict(get_level(level).split_episodes)
+    if split not in counts:
+        raise UserError(f"unknown split {split!r}; expected one of {', '.join(SPLITS)}")
+    return counts[split]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -327,47 +364,51 @@ def write_split_file(path: str | Path, episodes: Sequence[Episode]) -> str:
     return hashlib.sha256(content).hexdigest()
 
 
-def _split_bytes(split: str) -> bytes:
-    _split_spec(split)
-    ref = resources.files(__package__).joinpath(_SPLIT_DIR, f"{split}.jsonl.gz")
+def _split_file(split: str, level: str) -> str:
+    split_count(split, level)
+    return f"{get_level(level).id_prefix}{split}.jsonl.gz"
+
+
+def _split_bytes(split: str, level: str) -> bytes:
+    ref = resources.files(__package__).joinpath(_SPLIT_DIR, _split_file(split, level))
     try:
         return gzip.decompress(ref.read_bytes())
     except FileNotFoundError:
-        raise UserError(f"the frozen {split} split file is missing from the installation ({ref})") from None
+        raise UserError(f"the frozen {level} {split} split file is missing from the installation ({ref})") from None
 
 
-def split_checksum(split: str) -> str:
+def split_checksum(split: str, level: str = DEFAULT_LEVEL) -> str:
     """sha256 of the canonical (decompressed) split content, independent of the zlib build."""
-    return hashlib.sha256(_split_bytes(split)).hexdigest()
+    return hashlib.sha256(_split_bytes(split, level)).hexdigest()
 
 
-@functools.lru_cache(maxsize=4)
-def _official(split: str) -> tuple[Episode, ...]:
-    rows = [json.loads(line) for line in _split_bytes(split).decode().splitlines() if line]
+@functools.lru_cache(maxsize=8)
+def _official(split: str, level: str) -> tuple[Episode, ...]:
+    rows = [json.loads(line) for line in _split_bytes(split, level).decode().splitlines() if line]
     return tuple(Episode.from_row(r) for r in rows)
 
 
-def official_split(split: str) -> list[Episode]:
-    """The frozen episodes of `split` ('seen' or 'unseen'), in episode-id order."""
-    return list(_official(split))
+def official_split(split: str, level: str = DEFAULT_LEVEL) -> list[Episode]:
+    """The frozen episodes of `split` ('seen' or 'unseen') of `level`, in episode-id order."""
+    return list(_official(split, level))
 
 
-def split_path(split: str) -> Path:
+def split_path(split: str, level: str = DEFAULT_LEVEL) -> Path:
     """Where the frozen file of `split` lives in the source tree (for regeneration)."""
-    _split_spec(split)
-    return Path(__file__).resolve().parent / _SPLIT_DIR / f"{split}.jsonl.gz"
+    return Path(__file__).resolve().parent / _SPLIT_DIR / _split_file(split, level)
 
 
-def regenerate_split(split: str, count: int | None = None, workers: int = 1) -> list[Episode]:
+def regenerate_split(split: str, count: int | None = None, workers: int = 1, level: str = DEFAULT_LEVEL
+                     ) -> list[Episode]:
     """Generate the first `count` episodes of an official split (all by default)."""
-    _, total = _split_spec(split)
+    total = split_count(split, level)
     indices = range(total if count is None else count)
     if workers <= 1:
-        return [generate_episode(split, i) for i in indices]
+        return [generate_episode(split, i, level) for i in indices]
     import multiprocessing as mp
 
     with mp.get_context("fork").Pool(workers) as pool:
-        return pool.starmap(generate_episode, [(split, i) for i in indices], chunksize=16)
+        return pool.starmap(generate_episode, [(split, i, level) for i in indices], chunksize=16)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -381,21 +422,42 @@ def coincides(a: Episode, b: Episode, tolerance_m: float = COINCIDE_M) -> bool:
     return (math.dist(a.start[:2], b.start[:2]) < tolerance_m) and (math.dist(a.goal, b.goal) < tolerance_m)
 
 
-@functools.lru_cache(maxsize=1)
-def _seen_by_scene() -> dict[str, tuple[Episode, ...]]:
+@functools.lru_cache(maxsize=2)
+def _seen_by_scene(level: str) -> dict[str, tuple[Episode, ...]]:
     out: dict[str, list[Episode]] = {}
-    for ep in official_split("seen"):
+    for ep in official_split("seen", level):
         out.setdefault(ep.scene_id, []).append(ep)
     return {k: tuple(v) for k, v in out.items()}
 
 
-def training_task(index: int, seed: int) -> Episode:
-    """Training task `index` of the task set `seed`: seen scenes, never coinciding with a seen-split episode."""
+@dataclass(frozen=True)
+class TaskSet:
+    """Which training tasks a recipe collects: the seed, the level and the goal-group size."""
+
+    seed: int
+    level: str = DEFAULT_LEVEL
+    # consecutive tasks that share a scene and a goal sequence: larger groups sweep less (one field
+    # serves more tasks) but repeat goals: groups of 6 left 155 distinct goals in 800 tasks
+    goal_group: int = 1
+
+    @classmethod
+    def from_recipe(cls, recipe) -> "TaskSet":
+        return cls(recipe.data.task_seed, recipe.sim.level, recipe.data.goal_group)
+
+    def task(self, index: int) -> Episode:
+        return training_task(index, self.seed, self.level, self.goal_group)
+
+
+def training_task(index: int, seed: int, level: str = DEFAULT_LEVEL, goal_group: int = 1) -> Episode:
+    """Training task `index` of the task set `seed` on `level`: seen scenes, never coinciding with a
+    seen-split episode; `goal_group` consecutive tasks share a scene and a goal sequence."""
     if index < 0:
         raise UserError(f"training task index must be non-negative, got {index}")
-    group = index // TRAIN_GOAL_GROUP
-    scene_id = training_scene(index, seed)
-    evaluation = _seen_by_scene().get(scene_id, ())
+    if goal_group < 1:
+        raise UserError(f"the goal group must be at least 1 task, got {goal_group}")
+    group = index // goal_group
+    scene_id = training_scene(index, seed, level, goal_group)
+    evaluation = _seen_by_scene(level).get(scene_id, ())
     for attempt in range(64):
         task = _training_candidate(scene_id, seed, group, index, attempt, evaluation)
         if task is not _COINCIDENT:
@@ -403,17 +465,17 @@ def training_task(index: int, seed: int) -> Episode:
     raise RuntimeError(f"training task {index} (seed {seed}) keeps coinciding with evaluation episodes")
 
 
-def training_scene(index: int, seed: int) -> str:
+def training_scene(index: int, seed: int, level: str = DEFAULT_LEVEL, goal_group: int = 1) -> str:
     """The seen scene of training task `index` (shared by its goal group)."""
-    cycle, position = divmod(index // TRAIN_GOAL_GROUP, SCENE_SETS["seen"])
-    return _scene_cycle(seed, cycle)[position]
+    cycle, position = divmod(index // goal_group, SCENE_SETS["seen"])
+    return _scene_cycle(seed, cycle, level)[position]
 
 
 @functools.lru_cache(maxsize=64)
-def _scene_cycle(seed: int, cycle: int) -> tuple[str, ...]:
+def _scene_cycle(seed: int, cycle: int, level: str) -> tuple[str, ...]:
     """The seen scenes in the order one cycle of goal groups visits them."""
-    ids = scene_ids("seen")
-    order = np.random.default_rng(_seed(f"train/{seed}/scenes", cycle)).permutation(len(ids))
+    ids = scene_ids("seen", level)
+    order = np.random.default_rng(_seed(get_level(level), f"train/{seed}/scenes", cycle)).permutation(len(ids))
     return tuple(ids[int(k)] for k in order)
 
 
@@ -427,24 +489,29 @@ def prepare_scene(scene_id: str) -> None:
 
 def _training_candidate(scene_id: str, seed: int, group: int, index: int, attempt: int,
                         avoid: Sequence[Episode]) -> Episode | str:
-    """Like :func:`sample_episode`, but trial k uses goal k // WINDOWS_PER_GOAL of the group's shared sequence.
+    """Like :func:`sample_episode`, but trial k uses goal k // windows_per_goal of the group's shared sequence.
 
     A redrawn candidate (`attempt` > 0: the last one coincided with an episode of `avoid`) first
     tries other starts for the same goals, and every `_REDRAWS_PER_GOAL` attempts skips a goal,
     since a goal with floor at the target length only in one small corner can keep coinciding."""
     scene = load_scene(scene_id)
+    level = scene.level
     goals = _group_goals(scene_id, seed, group)
-    rng = np.random.default_rng(_seed(f"train/{seed}", index, attempt))
-    episode_id = f"{TRAIN_SPLIT}-{seed}-{index:06d}"
-    target = target_length(index)
+    rng = np.random.default_rng(_seed(level, f"train/{seed}", index, attempt))
+    episode_id = f"{level.id_prefix}{TRAIN_SPLIT}-{seed}-{index:06d}"
+    target = target_length(index, level)
     skip = attempt // _REDRAWS_PER_GOAL
     for trial in range(ATTEMPTS):
-        # the window widens with every trial, and every WINDOWS_PER_GOAL trials the goal changes
-        # (each goal costs a sweep): lengths stay spread over LENGTH_RANGE_M, just not matched to
-        # the target as tightly as the official splits'
+        # the window widens with every trial, and every windows_per_goal trials the goal changes
+        # (each goal costs a sweep): lengths stay spread over the level's range, just not matched
+        # to the target as tightly as the official splits'
         window = LENGTH_WINDOW_M * (1 + trial)
-        goal = goals.get(skip + trial // WINDOWS_PER_GOAL)
-        episode = _try_start(scene, TRAIN_SPLIT, episode_id, goal, target, window, rng, avoid)
+        goal = goals.get(skip + trial // level.windows_per_goal)
+        # the door count relaxes with the trials of every attempt so far: a redraw after a
+        # coincidence may take the other count (the few goals that allow the task's own count in a
+        # scene of small rooms can be the evaluation episodes')
+        episode = _try_start(scene, TRAIN_SPLIT, episode_id, goal, target, window, rng, avoid,
+                             doors=level.doors_for(index, attempt * ATTEMPTS + trial))
         if episode is not None:
             return episode  # an Episode, or _COINCIDENT: the caller redraws with the next attempt
     raise RuntimeError(f"no training task found for {seed}/{index} in {scene_id} after {ATTEMPTS} trials")
@@ -455,7 +522,7 @@ class _GoalSequence:
 
     def __init__(self, scene_id: str, seed: int, group: int):
         self.scene_id = scene_id
-        self._rng = np.random.default_rng(_seed(f"train/{seed}/goals", group))
+        self._rng = np.random.default_rng(_seed(load_scene(scene_id).level, f"train/{seed}/goals", group))
         self._goals: list[tuple] = []
         self._lock = threading.Lock()
 
@@ -471,11 +538,11 @@ def _group_goals(scene_id: str, seed: int, group: int) -> _GoalSequence:
     return _GoalSequence(scene_id, seed, group)
 
 
-def training_tasks(n: int, seed: int) -> list[Episode]:
-    """The first `n` training tasks of task set `seed` (the same tasks whatever `n`)."""
+def training_tasks(n: int, tasks: TaskSet) -> list[Episode]:
+    """The first `n` training tasks of a task set (the same tasks whatever `n`)."""
     if n < 0:
         raise UserError(f"the number of training tasks must be non-negative, got {n}")
-    return [training_task(i, seed) for i in range(n)]
+    return [tasks.task(i) for i in range(n)]
 
 
 def length_histogram(episodes: Sequence[Episode], edges: Sequence[float] = tuple(range(4, 16))) -> list[tuple[str, int]]:
@@ -484,11 +551,12 @@ def length_histogram(episodes: Sequence[Episode], edges: Sequence[float] = tuple
     return [(f"{edges[i]:g}-{edges[i + 1]:g} m", int(c)) for i, c in enumerate(counts)]
 
 
-if __name__ == "__main__":  # python -m wnm3d_cli.sim.episodes [workers]: rewrite the frozen files
+if __name__ == "__main__":  # python -m wnm3d_cli.sim.episodes LEVEL [workers]: rewrite a level's frozen files
     import sys
 
-    n_workers = int(sys.argv[1]) if len(sys.argv) > 1 else 2
+    level_name = sys.argv[1] if len(sys.argv) > 1 else DEFAULT_LEVEL
+    n_workers = int(sys.argv[2]) if len(sys.argv) > 2 else 2
     for name in SPLITS:
-        eps = regenerate_split(name, workers=n_workers)
-        digest = write_split_file(split_path(name), eps)
-        print(name, len(eps), digest, length_histogram(eps))
+        eps = regenerate_split(name, workers=n_workers, level=level_name)
+        digest = write_split_file(split_path(name, level_name), eps)
+        print(level_name, name, len(eps), digest, length_histogram(eps))

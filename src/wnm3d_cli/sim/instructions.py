@@ -343,6 +343,41 @@ def render_instruction(scene: Scene, events: Sequence[RouteEvent], rng: np.rando
     return " ".join(s[0].upper() + s[1:] + "." for s in sentences)
 
 
+_GOAL_AT = {
+    "front": ["go to the {lm} in {room}", "walk up to the {lm} in {room}", "find the {lm} in {room} and face it"],
+    "next": ["go to the {lm} in {room}", "stop by the {lm} in {room}", "find the {lm} in {room} and stop beside it"],
+}
+_GOAL_THROUGH = ["leave {a} and {goal}", "go into {b}, then {goal}", "walk through the door and {goal}"]
+_GOAL_ROOM = ["go to {room}", "walk into {room} and stop"]
+
+
+def render_goal_instruction(scene: Scene, events: Sequence[RouteEvent], rng: np.random.Generator) -> str:
+    """A few words for the `easy` level: which way to turn first (when the start faces away from
+    the route), the door, if any, and the goal's landmark and room.
+
+    The way there is left to the agent; what a small learner can ground is the goal's appearance
+    (a coloured piece of furniture in a room whose walls show its kind). The first turn is said
+    because nothing in the start view can tell a reactive policy whether the goal lies to its left
+    or its right; a regression to the mean of both is no turn at all."""
+    stop = events[-1]
+    room = room_name(scene, stop.room)
+    if stop.landmark >= 0:
+        goal = _pick(rng, _GOAL_AT[stop.relation or "next"]).format(lm=scene.landmarks[stop.landmark].name, room=room)
+    else:
+        goal = _pick(rng, _GOAL_ROOM).format(room=room)
+    doors = [e for e in events if e.kind == "door"]
+    if doors:
+        door = doors[-1]
+        text = _pick(rng, _GOAL_THROUGH).format(a=room_name(scene, door.from_room), b=room_name(scene, door.room),
+                                                goal=goal)
+    else:
+        text = goal
+    orient = [e for e in events if e.kind == "orient"]
+    if orient:
+        text = f"{_pick(rng, _ORIENT[orient[0].direction])}, then {text}"
+    return text[0].upper() + text[1:] + "."
+
+
 def generate_instruction(scene: Scene, route, start_yaw: float | None, rng: np.random.Generator) -> str:
     """An R2R-style instruction for following `route` (world (M, 2) polyline) from `start_yaw`."""
     return render_instruction(scene, describe_route(scene, route, start_yaw), rng)

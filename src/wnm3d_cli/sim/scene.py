@@ -1,13 +1,15 @@
 """Procedural apartments: typed rooms joined by doors, furniture landmarks, per-room materials.
 
-A scene is a pure function of its id: the benchmark version, the scene set and the index fix
-the seed, so the `seen` and `unseen` sets (and every split built on them) are reproducible
-without shipping any data. Everything downstream reads the rasters below: the renderer casts
+A scene is a pure function of its id: the level's benchmark version, the scene set and the index
+fix the seed, so the `seen` and `unseen` sets of each level (and every split built on them) are
+reproducible without shipping any data; the level (:mod:`~wnm3d_cli.sim.levels`) also sets the
+room count and whether a room's materials follow its kind. Everything downstream reads the rasters below: the renderer casts
 rays through `height`, the expert plans on `occupancy`, instructions read `rooms`/`landmarks`.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import hashlib
 import re
@@ -18,11 +20,11 @@ from scipy import ndimage
 
 from ..errors import UserError
 from .geometry import world_cell, world_to_pixel
+from .levels import LEVELS, Level, level_of_id
 
-BENCHMARK_VERSION = "homes-v1"
 # of the training-task sampler (`sim.episodes.training_task`): datasets record it, since a change
 # redraws every task. Kept here so that reading a dataset's metadata needs no sampler (nor numba)
-TRAINING_TASKS_VERSION = 2
+TRAINING_TASKS_VERSION = 3
 SCENE_SETS = {"seen": 120, "unseen": 40}
 RESOLUTION_M = 0.05
 WALL_HEIGHT_M = 2.6
@@ -63,6 +65,19 @@ COLOURS = {
     "orange": (235, 130, 30),
     "purple": (130, 50, 160),
 }
+# the `easy` level's room appearance: a kind is recognisable from its walls and floor, as in most
+# homes (tiled bathrooms, wooden bedrooms), not only through its furniture. Wall tints are pale and
+# distinct from every landmark colour above; (wall colour, floor colour, wall pattern, floor pattern)
+KIND_MATERIALS = {
+    "bedroom": ((165, 185, 235), (150, 100, 60), 1, 0),
+    "kitchen": ((240, 235, 185), (205, 205, 205), 2, 1),
+    "living room": ((235, 205, 160), (110, 75, 50), 0, 0),
+    "bathroom": ((160, 225, 225), (225, 225, 235), 2, 3),
+    "hallway": ((205, 205, 205), (80, 80, 85), 0, 2),
+    "office": ((190, 230, 165), (105, 105, 150), 3, 2),
+    "dining room": ((240, 175, 155), (175, 125, 85), 3, 1),
+}
+KIND_JITTER = 10  # per-channel spread of a room's colours around its kind's
 
 
 @dataclass(frozen=True)
@@ -140,6 +155,11 @@ class Scene:
         return self.occupancy.shape
 
     @property
+    def level(self) -> Level:
+        """The benchmark level this scene belongs to (read off its id)."""
+        return level_of_id(self.scene_id)
+
+    @property
     def extent_m(self) -> tuple[float, float]:
         rows, cols = self.occupancy.shape
         return (cols * self.resolution, rows * self.resolution)
@@ -207,26 +227,36 @@ def _dilate(mask: np.ndarray, pixels: int) -> np.ndarray:
     return ndimage.binary_dilation(mask, structure=_disk(pixels))
 
 
-def scene_ids(split: str) -> list[str]:
+def scene_ids(split: str, level: str = "full") -> list[str]:
     if split not in SCENE_SETS:
         raise UserError(f"unknown scene set {split!r}; expected one of {sorted(SCENE_SETS)}")
-    return [f"{split}-{i:04d}" for i in range(SCENE_SETS[split])]
+    return [LEVELS[level].scene_id(split, i) for i in range(SCENE_SETS[split])]
 
 
-_SCENE_ID = re.compile(r"^(seen|unseen)-(\d{4})$")
+_SCENE_ID = re.compile(r"^(?:[a-z]+-)?(seen|unseen)-(\d{4})$")
 
 
 @functools.lru_cache(maxsize=256)
 def load_scene(scene_id: str) -> Scene:
-    """The scene with this id (``seen-0007``, ``unseen-0012``); an unknown id is a UserError."""
+    """The scene with this id (``seen-0007``, ``unseen-0012``, ``easy-seen-0007``); an unknown id is a UserError."""
     match = _SCENE_ID.match(scene_id)
-    if not match or int(match.group(2)) >= SCENE_SETS[match.group(1)]:
+    level = level_of_id(scene_id)
+    if (not match or int(match.group(2)) >= SCENE_SETS[match.group(1)]
+            or not scene_id.startswith(level.id_prefix + match.group(1))):
         raise UserError(
             f"unknown scene {scene_id!r}; scenes are seen-0000..seen-{SCENE_SETS['seen'] - 1:04d} "
-            f"and unseen-0000..unseen-{SCENE_SETS['unseen'] - 1:04d}"
+            f"and unseen-0000..unseen-{SCENE_SETS['unseen'] - 1:04d}, with a level prefix such as 'easy-'"
         )
-    digest = hashlib.sha256(f"{BENCHMARK_VERSION}/{scene_id}".encode()).digest()
-    return generate_scene(scene_id, int.from_bytes(digest[:8], "little"))
+    # the full level's seeds are the frozen homes-v1 ones: "<benchmark>/<scene set>-<index>"
+    name = f"{level.benchmark}/{scene_id[len(level.id_prefix):]}"
+    for attempt in range(8):
+        digest = hashlib.sha256((name if attempt == 0 else f"{name}/{attempt}").encode()).digest()
+        scene = generate_scene(scene_id, int.from_bytes(digest[:8], "little"), level)
+        # a level whose goals are landmarks needs them: a layout where furniture would block a door
+        # (about 1 in 60) is drawn again
+        if not level.goals_at_landmarks or scene.landmarks:
+            return scene
+    raise RuntimeError(f"no furnished layout for {scene_id} in 8 attempts")
 
 
 def _snap(value: float) -> float:
@@ -304,12 +334,24 @@ def _random_colour(rng: np.random.Generator, lo: int, hi: int) -> tuple[int, int
     return tuple(int(v) for v in rng.integers(lo, hi, size=3))
 
 
-def generate_scene(scene_id: str, seed: int) -> Scene:
+def _kind_materials(room: Room, rng: np.random.Generator) -> Room:
+    """`room` dressed in its kind's materials, its colours jittered a little (rooms of a kind stay alike)."""
+    wall, floor, wall_pattern, floor_pattern = KIND_MATERIALS[room.kind]
+
+    def jitter(colour):
+        shift = rng.integers(-KIND_JITTER, KIND_JITTER + 1, size=3)
+        return tuple(int(np.clip(c + d, 0, 255)) for c, d in zip(colour, shift))
+
+    return dataclasses.replace(room, wall_colour=jitter(wall), floor_colour=jitter(floor),
+                               wall_pattern=wall_pattern, floor_pattern=floor_pattern)
+
+
+def generate_scene(scene_id: str, seed: int, level: Level = LEVELS["full"]) -> Scene:
     rng = np.random.default_rng(seed)
     res = RESOLUTION_M
     width = _snap(rng.uniform(9.0, 15.0))
     height = _snap(rng.uniform(7.0, 11.0))
-    count = int(rng.integers(4, 8))
+    count = int(rng.integers(*level.room_count))
     rects = _split_rooms(rng, width, height, count, min_side=2.6)
     kinds = _assign_kinds(rng, rects)
 
@@ -382,6 +424,8 @@ def generate_scene(scene_id: str, seed: int) -> Scene:
         )
         for i in range(len(rects))
     )
+    if level.materials_by_kind:  # drawn after the random ones, which leaves the full level's draws as they were
+        rooms = tuple(_kind_materials(room, rng) for room in rooms)
 
     height_map = np.where(occupancy, np.float32(WALL_HEIGHT_M), np.float32(0.0)).astype(np.float32)
     landmark_map = np.full((rows, cols), -1, dtype=np.int16)

@@ -233,6 +233,17 @@ def prune(run: Path, keep: int) -> None:
         shutil.rmtree(p)
 
 
+def require_world_model(ckpt: Checkpoint, what: str) -> None:
+    """Refuse a checkpoint that holds no world-action model (a pretrained encoder, the bc baseline)
+    before its weights meet a world model's state dict, where the failure would be a traceback."""
+    if ckpt.config.get("module"):
+        raise UserError(f"{what} is a pretrained {ckpt.config['module']} checkpoint, not a world-action policy")
+    from ..models.bc import MODEL_NAME
+
+    if ckpt.config.get("model") == MODEL_NAME:
+        raise UserError(f"{what} is a bc checkpoint (from `wnm3d bc-train`), not a world-action policy")
+
+
 def model_view(recipe: Recipe) -> dict:
     """What a checkpoint's weights depend on: another value here means another model."""
     return {"model": asdict(recipe.model), "sim": asdict(recipe.sim)}

@@ -49,7 +49,7 @@ from ..recipe import Recipe
 from ..rewards import RewardRecord, load_flow_ridge, score_sample
 from ..rollout.policy import MIN_ROWS, decode_actions, paired_velocity_fns
 from ..sim.scene import Scene, load_scene
-from .checkpoint import check_compatible, open_checkpoint, resume_run, run_steps
+from .checkpoint import check_compatible, open_checkpoint, require_world_model, resume_run, run_steps
 from .distributed import Distributed
 from .grpo_objective import StratumRatios, group_advantages, group_spread, ratio_stats, stage3_loss
 from .objective import frame_to_image, frames_to_video, require_embedded_context
@@ -137,9 +137,7 @@ class GrpoTrainer:
         self.placement = Placement.resolve(recipe.compute, self.dist)
         g = recipe.grpo
         self.init = open_checkpoint(settings.init)
-        if self.init.config.get("module"):
-            raise UserError(f"--init {settings.init} is a pretrained {self.init.config['module']} checkpoint, "
-                            f"not a world-action policy")
+        require_world_model(self.init, f"--init {settings.init}")
         check_compatible(self.init.recipe(), recipe, f"--init {settings.init}")
         self.normalizer = ActionNormalizer.from_dict(self.init.action_stats())
         reader = DatasetReader(settings.data, recipe, kinds=("dagger",))

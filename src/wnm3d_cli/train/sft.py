@@ -23,7 +23,7 @@ from ..data.loader import SampleSpec, TrajectorySamples
 from ..data.normalize import ActionNormalizer
 from ..data.reader import DatasetReader
 from ..models.world_model import WorldActionModel, build_model
-from .checkpoint import check_compatible, open_checkpoint, resume_run, run_steps
+from .checkpoint import check_compatible, open_checkpoint, require_world_model, resume_run, run_steps
 from .distributed import Distributed
 from .objective import require_embedded_context, world_action_objective
 from .parallel import Placement
@@ -90,6 +90,7 @@ class SftTrainer:
         self.readers = [DatasetReader(d, recipe, kinds=("astar", "dagger")) for d in settings.data]
         self.init = open_checkpoint(settings.init) if settings.init is not None else None
         if self.init is not None:
+            require_world_model(self.init, f"--init {settings.init}")
             check_compatible(self.init.recipe(), recipe, f"--init {settings.init}")
             self.normalizer = ActionNormalizer.from_dict(self.init.action_stats())
         else:
