@@ -21,6 +21,7 @@ import torch
 
 from wnm3d_cli.data.loader import history_indices
 from wnm3d_cli.data.normalize import ActionNormalizer
+from wnm3d_cli.errors import UserError
 from wnm3d_cli.recipe import load_recipe
 from wnm3d_cli.rollout.harness import FrameSource, Observation, PrivilegedState
 from wnm3d_cli.rollout.policy import (
@@ -434,3 +435,14 @@ def test_probe_policy_reports_turns_instruction_sensitivity_and_stopping(ckpts, 
         assert 0.0 <= end["stop_rate"] <= 1.0 and 0.0 <= end["xy_path_min_m"] <= end["xy_path_median_m"]
     assert set(report["instruction_sensitivity"]) == {"yaw_shift_permuted_instructions", "yaw_shift_new_noise",
                                                       "expert_yaw_spread"}
+
+
+def test_a_policy_runs_under_a_recipe_of_the_other_level(ckpts):
+    """The level is not part of what the weights depend on: a checkpoint of one level loads under a
+    recipe of the other, and anything else that differs is still another model."""
+    a, _, fast = ckpts
+    recipe = load_recipe(fast)
+    full = dataclasses.replace(recipe, sim=dataclasses.replace(recipe.sim, level="full"))
+    assert recipe.sim.level == "easy" and inspect_policy(a, full).recipe.sim.level == "full"
+    with pytest.raises(UserError, match="another recipe"):
+        inspect_policy(a, dataclasses.replace(recipe, sim=dataclasses.replace(recipe.sim, hfov_deg=60.0)))

@@ -245,8 +245,11 @@ def require_world_model(ckpt: Checkpoint, what: str) -> None:
 
 
 def model_view(recipe: Recipe) -> dict:
-    """What a checkpoint's weights depend on: another value here means another model."""
-    return {"model": asdict(recipe.model), "sim": asdict(recipe.sim)}
+    """What a checkpoint's weights depend on: another value here means another model. The benchmark
+    level is not among them: a policy trained on one level runs (and fine-tunes) on the other."""
+    sim = asdict(recipe.sim)
+    sim.pop("level")
+    return {"model": asdict(recipe.model), "sim": sim}
 
 
 def check_compatible(ckpt_recipe: Recipe, recipe: Recipe, what: str) -> None:
