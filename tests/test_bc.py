@@ -144,31 +144,6 @@ def test_samples_are_the_world_models(root):
     assert batch["ids"].shape == (2, m.dit.text_len) and batch["mask"][:, 0].all()
 
 
-def test_a_mirrored_sample_is_the_mirror_image_of_the_route(root):
-    """Views flipped left to right, lateral motion and turns negated, left and right swapped in words."""
-    from wnm3d_cli.train.bc import mirror_instruction, step_samples
-
-    folder, recipe, _ = root
-    m = recipe.model
-    reader = DatasetReader(folder / "astar", recipe, kinds=("astar",))
-    normalizer = reader.normalizer(m.action_scale, m.action_width)
-    data = BcFrames(reader, recipe, normalizer)
-    index = np.array([3, 3, len(data) - 5])
-    plain = data.batch(index)
-    mirrored = data.batch(index, np.array([False, True, True]))
-    assert torch.equal(mirrored["views"][0], plain["views"][0])
-    assert torch.equal(mirrored["views"][1], plain["views"][1].flip(2))
-    physical = normalizer.denormalize(np.pad(plain["actions"].numpy(), ((0, 0), (0, 0), (0, m.action_width - 3))))
-    flipped = normalizer.denormalize(np.pad(mirrored["actions"].numpy(), ((0, 0), (0, 0), (0, m.action_width - 3))))
-    assert np.allclose(flipped[1], physical[1] * [1, -1, -1], atol=2e-2)  # up to the quantile clipping
-    assert torch.equal(mirrored["stop"], plain["stop"])
-    assert mirror_instruction("Turn left, then face right by the bright lamp.") == \
-        "Turn right, then face left by the bright lamp."
-    index, flips = step_samples(0, 5, 64, 1000, mirror=True)
-    assert np.array_equal(index, step_samples(0, 5, 64, 1000)[0]) and 10 < flips.sum() < 54
-    assert step_samples(0, 5, 64, 1000)[1] is None
-
-
 # ---- training ---------------------------------------------------------------------------------------
 
 

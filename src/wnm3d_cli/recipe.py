@@ -390,9 +390,6 @@ class BcConfig:
     # the instruction also scales and shifts every CNN layer's channels (FiLM, Perez et al. 2018), so
     # the views are read for what the instruction names rather than beside it
     film: bool = True
-    # train on each sample's mirror image half the time: views flipped left to right, lateral motion
-    # and turns negated, "left" and "right" swapped in the instruction (what the mirrored route says)
-    mirror: bool = False
     hidden: int = 256  # the MLP over [views; instruction]
     lr: float = 1e-3
     weight_decay: float = 1e-4

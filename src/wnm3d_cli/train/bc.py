@@ -15,7 +15,6 @@ schedule restored from a ``step-*`` checkpoint, a resumed run repeats the uninte
 
 from __future__ import annotations
 
-import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -68,8 +67,7 @@ class BcFrames:
         total = int(sum(counts))
         # one allocation: at cpu scale the frames are ~0.6 GB, and a list of them concatenated would be twice that
         self.frames = np.empty((total, bc.height, bc.width, 3), np.uint8)
-        views, actions, mirrored, stop, rows, times = [], [], [], [], [], []
-        flip = np.array([1.0, -1.0, -1.0])[: m.action_dims]  # (dx, dy, dyaw) of the mirror image
+        views, actions, stop, rows, times = [], [], [], [], []
         offset = 0
         for row, episode in enumerate(episodes):
             poses = reader.poses(episode)
@@ -83,7 +81,6 @@ class BcFrames:
                 s = build_sample(poses, t, spec)
                 views.append(offset + s["history_index"])
                 actions.append(s["actions"][:, : m.action_dims])
-                mirrored.append(normalizer.normalize(s["actions_raw"] * flip)[:, : m.action_dims])
             stop.append(stop_labels(route, bc.stop_radius_m))
             rows.append(np.full(n, row, dtype=np.int64))
             times.append(np.arange(n, dtype=np.int64))
@@ -94,52 +91,28 @@ class BcFrames:
             raise UserError(f"{reader.folder} holds no frames to train on")
         self.view_index = np.stack(views)
         self.actions = np.stack(actions).astype(np.float32)
-        self.mirrored = np.stack(mirrored).astype(np.float32)
         self.stop = np.concatenate(stop)
         self.episode_row = np.concatenate(rows)
         self.t = np.concatenate(times)
         self.ids, self.mask = tokenizer_for(recipe)(instructions)
-        self.mirror_ids, self.mirror_mask = tokenizer_for(recipe)([mirror_instruction(t) for t in instructions])
 
     def __len__(self) -> int:
         return len(self.frames)
 
-    def batch(self, index: np.ndarray, mirror: np.ndarray | None = None) -> dict[str, torch.Tensor]:
-        """The samples at frame `index`, those where `mirror` is set as their mirror images."""
+    def batch(self, index: np.ndarray) -> dict[str, torch.Tensor]:
         rows = torch.from_numpy(self.episode_row[index])
-        views = self.frames[self.view_index[index]]
-        ids, mask, actions = self.ids[rows], self.mask[rows], self.actions[index]
-        if mirror is not None and mirror.any():
-            views = views.copy()
-            views[mirror] = views[mirror][:, :, :, ::-1]
-            flipped = torch.from_numpy(mirror)
-            ids = torch.where(flipped[:, None], self.mirror_ids[rows], ids)
-            mask = torch.where(flipped[:, None], self.mirror_mask[rows], mask)
-            actions = np.where(mirror[:, None, None], self.mirrored[index], actions)
         return {
-            "views": torch.from_numpy(np.ascontiguousarray(views)),
-            "ids": ids,
-            "mask": mask,
-            "actions": torch.from_numpy(np.ascontiguousarray(actions)),
+            "views": torch.from_numpy(self.frames[self.view_index[index]]),
+            "ids": self.ids[rows],
+            "mask": self.mask[rows],
+            "actions": torch.from_numpy(self.actions[index]),
             "stop": torch.from_numpy(self.stop[index]),
         }
 
 
-_LATERAL = re.compile(r"\b(left|right)\b")
-
-
-def mirror_instruction(text: str) -> str:
-    """What the instruction of the mirrored route says: "left" and "right" swapped."""
-    return _LATERAL.sub(lambda m: "right" if m.group(1) == "left" else "left", text)
-
-
-def step_samples(seed: int, step: int, count: int, frames: int, mirror: bool = False
-                 ) -> tuple[np.ndarray, np.ndarray | None]:
-    """The global frame indices of step ``step`` and which of them are mirrored: a function of
-    (seed, step) alone, so resuming replays them."""
-    rng = np.random.default_rng([seed, 2_000, step])
-    index = rng.integers(0, frames, size=count)
-    return index, (rng.random(count) < 0.5 if mirror else None)
+def step_samples(seed: int, step: int, count: int, frames: int) -> np.ndarray:
+    """The global frame indices of step ``step``: a function of (seed, step) alone, so resuming replays them."""
+    return np.random.default_rng([seed, 2_000, step]).integers(0, frames, size=count)
 
 
 def bc_loss(model, batch: dict[str, torch.Tensor], stop_weight: float) -> tuple[torch.Tensor, dict[str, float]]:
@@ -238,7 +211,7 @@ class BcTrainer:
         tic = time.perf_counter()
         bc = self.recipe.bc
         data = self.load_data()
-        batch = self.placement.to_device(data.batch(*step_samples(bc.seed, step, bc.batch_size, len(data), bc.mirror)))
+        batch = self.placement.to_device(data.batch(step_samples(bc.seed, step, bc.batch_size, len(data))))
         with self.placement.autocast():
             loss, terms = bc_loss(self.model, batch, bc.stop_weight)
         if not torch.isfinite(loss):
