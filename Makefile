@@ -45,7 +45,7 @@ metrics = $(foreach s,$(SPLITS),$(RES)/$(1)/$(2)/$(s)/metrics.json)
 BASELINE_METRICS := $(foreach a,$(AGENTS) bc,$(foreach s,$(SPLITS),$(RES)/baselines/$(a)/$(s)/metrics.json))
 ABLATION_METRICS := $(foreach v,$(VARIANTS),$(foreach c,$(CONFIGS),$(call metrics,$(v),$(c)))) $(BASELINE_METRICS)
 
-.PHONY: help setup test bench stage1 stage2 stage3 stage1grpo baselines eval ablation report curriculum clean-run
+.PHONY: help setup test bench stage1 stage2 stage3 stage1grpo baselines eval ablation report probes curriculum clean-run
 
 help: ## List the targets with one line each
 	@grep -E '^[a-zA-Z0-9_-]+:.*## ' $(MAKEFILE_LIST) | sed -E 's/^([^:]+):.*## (.*)/\1\t\2/' | expand -t 14
@@ -86,9 +86,15 @@ $(CKPT)/vae/final/config.json: $(DATA)/astar/meta/info.json
 $(CKPT)/geometry/final/config.json: $(DATA)/astar/meta/info.json
 	$(SOLO) pretrain-geo $(R) --data $(DATA)/astar --out $(CKPT)/geometry
 
+# the frozen encoders' per-frame outputs beside the A* shards, read by both variants' Stage I
+# (README "The per-frame encoder cache"); one process with WORKERS workers, like collection
+$(DATA)/astar/encoded/info.json: $(DATA)/astar/meta/info.json $(CKPT)/vae/final/config.json $(CKPT)/geometry/final/config.json
+	$(SOLO) encode-frames $(R) --data $(DATA)/astar --vae $(CKPT)/vae --geometry $(CKPT)/geometry --workers $(WORKERS)
+
 # ---- Stage I and II per variant -----------------------------------------------------------------
 
-$(CKPT)/%/stage1/final/config.json: $(DATA)/astar/meta/info.json $(CKPT)/vae/final/config.json $(CKPT)/geometry/final/config.json
+$(CKPT)/%/stage1/final/config.json: $(DATA)/astar/meta/info.json $(CKPT)/vae/final/config.json $(CKPT)/geometry/final/config.json \
+		$(DATA)/astar/encoded/info.json
 	$(STEP) sft $(R) --variant $* --data $(DATA)/astar --out $(CKPT)/$*/stage1 --vae $(CKPT)/vae --geometry $(CKPT)/geometry
 
 $(DATA)/%/dagger1/meta/info.json: $(CKPT)/%/stage1/final/config.json
@@ -96,6 +102,14 @@ $(DATA)/%/dagger1/meta/info.json: $(CKPT)/%/stage1/final/config.json
 
 $(CKPT)/%/stage2/final/config.json: $(CKPT)/%/stage1/final/config.json $(DATA)/%/dagger1/meta/info.json
 	$(STEP) sft $(R) --variant $* --init $(CKPT)/$*/stage1 --data $(DATA)/$*/dagger1 --out $(CKPT)/$*/stage2
+
+# WNM-3D's Stage II reads its history views from a cache of the rollout frames; WNM-2D has nothing
+# per frame there (a chunk's future is the expert's, its 2-D history is compressed in time together)
+$(DATA)/3d/dagger1/encoded/info.json: $(DATA)/3d/dagger1/meta/info.json $(CKPT)/vae/final/config.json \
+		$(CKPT)/geometry/final/config.json
+	$(SOLO) encode-frames $(R) --data $(DATA)/3d/dagger1 --vae $(CKPT)/vae --geometry $(CKPT)/geometry --workers $(WORKERS)
+
+$(CKPT)/3d/stage2/final/config.json: $(DATA)/3d/dagger1/encoded/info.json
 
 # ---- Stage III per variant: records of the policy it starts from, a flow ridge fitted on them -----
 # The full curriculum recollects records with the Stage-II policy; the ablation's A* SFT -> DanceGRPO
@@ -136,10 +150,24 @@ $(CKPT)/bc/final/config.json: $(DATA)/astar/meta/info.json
 $(RES)/baselines/bc/%/metrics.json: $(CKPT)/bc/final/config.json
 	$(STEP) evaluate $(R) --policy $(CKPT)/bc --split $* --seed $(SEED) --out $(RES)/baselines/bc/$*
 
-# ---- the report: rebuilt when any result, training log or report module is newer ----------------
+# ---- the learnability probe of each checkpoint: results/<variant>/<config>/probe.json -----------
+# Open-loop plans on the demonstrations of the first eval.probe_episodes episodes of each split
+# (`wnm3d probe`, one process: it has no ranks). `report` probes every checkpoint finished so far.
+
+$(RES)/%/probe.json: $(CKPT)/%/final/config.json
+	$(SOLO) probe $(R) --policy $(CKPT)/$* --out $@
+
+$(RES)/baselines/bc/probe.json: $(CKPT)/bc/final/config.json
+	$(SOLO) probe $(R) --policy $(CKPT)/bc --out $@
+
+PROBE_CKPTS := $(wildcard $(foreach v,$(VARIANTS),$(foreach c,$(CONFIGS),$(CKPT)/$(v)/$(c)/final/config.json)) \
+	$(CKPT)/bc/final/config.json)
+PROBES := $(patsubst $(CKPT)/%/final/config.json,$(RES)/%/probe.json,$(subst $(CKPT)/bc/,$(CKPT)/baselines/bc/,$(PROBE_CKPTS)))
+
+# ---- the report: rebuilt when any result, probe, training log or report module is newer ---------
 
 $(RES)/REPORT.md: $(wildcard $(RES)/*/*/*/metrics.json $(CKPT)/*/*/metrics.jsonl $(CKPT)/*/*/final/config.json) \
-		$(wildcard $(DATA)/*/*.ridge.json) \
+		$(wildcard $(DATA)/*/*.ridge.json) $(PROBES) \
 		$(wildcard src/wnm3d_cli/report/*.py) | $(WNM3D)
 	$(WNM3D) report $(RUN) --out $@
 
@@ -150,13 +178,14 @@ stage1grpo: $(call metrics,$(VARIANT),stage1grpo) ## The ablation's DanceGRPO st
 baselines: $(BASELINE_METRICS) ## The random, forward and oracle agents and the bc baseline (trained first) on both splits
 eval: $(foreach c,stage1 stage2 stage3,$(call metrics,$(VARIANT),$(c))) baselines ## VARIANT's three stages and the baselines, evaluated
 ablation: $(ABLATION_METRICS) ## The paper's eight configurations ({3d,2d} x 4) and the baselines on both splits (seed SEED)
-report: $(RES)/REPORT.md ## results/REPORT.md, summary.json and figures/ from whatever has been run so far
+report: $(RES)/REPORT.md ## results/REPORT.md, summary.json and figures/ from whatever has been run so far (probes included)
+probes: $(PROBES) ## The learnability probe (results/.../probe.json) of every checkpoint finished so far
 
 curriculum: | $(WNM3D) ## Everything for RECIPE: the ablation, then the report (bootstraps .venv/)
 	@if $(MAKE) -q ablation && $(MAKE) -q report; then \
 		echo "curriculum RECIPE=$(RECIPE): every output in $(RUN)/ is up to date; nothing to do"; \
 	else \
-		$(MAKE) -j$(JOBS) --output-sync=target ablation && $(MAKE) report && \
+		$(MAKE) -j$(JOBS) --output-sync=target ablation && $(MAKE) -j$(JOBS) --output-sync=target report && \
 		echo "curriculum RECIPE=$(RECIPE): done; see $(RES)/REPORT.md"; \
 	fi
 

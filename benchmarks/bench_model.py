@@ -27,6 +27,12 @@ Workloads (the ``cpu`` recipe unless --recipe):
   the noisy tokens.
 - ``policy_step``: ``sample`` plus encoding its conditions (geometry encoder + adapter or VAE
   history, context encoders, VAE of I_t): one replanning step of the policy.
+- ``stage1`` (alone: ``--workloads stage1``): Stage-I samples per CPU-second of one step through
+  the trainer's objective, in interleaved rounds: ``today`` (the recipe with causal clip latents
+  and cross-view geometry, the frozen encoders in the step), ``uncached`` (the recipe as it is,
+  no cache) and ``cached`` (the batch as read from ``wnm3d encode-frames`` rows); it prints each
+  round and the median ratios (the issue's target: cached >= 2x today). Loader work (JPEG
+  decoding, reading cache rows) is not in it.
 
 The machine is shared: besides wall-clock ratios the script prints ratios of FLOPs per CPU-second
 (process CPU time), which other processes disturb less. Compare rows of one run only.
@@ -39,6 +45,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from dataclasses import replace
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode, conv_flop_count, sdpa_backward_flop_count, sdpa_flop_count
@@ -148,7 +155,8 @@ def make_train_step(recipe, model, data: dict, cached: bool, generator: torch.Ge
                              shift=recipe.flow.shift, T=recipe.flow.train_timesteps, generator=generator)
         v_video, v_action = model.velocity(prefix, context, fb.video_noisy, fb.action_noisy, fb.sigma_blocks)
         loss, _ = world_action_loss(v_video, fb.video_target, fb.weight_blocks, v_action, fb.action_target,
-                                    fb.weight_blocks[:, 1:], action_mask, recipe.flow.action_loss_weight)
+                                    fb.weight_blocks[:, 1:], action_mask, recipe.flow.action_loss_weight,
+                                    action_reduction=recipe.flow.action_loss_reduction)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
@@ -206,6 +214,97 @@ def measure(name: str, fn, threads: int, repeats: int, extra: dict) -> dict:
     }
 
 
+def uncached_recipe(recipe):
+    """The recipe as it was before the per-frame cache (issue 22): causal clip latents, cross-view
+    geometry, float32 features; everything else, sizes included, unchanged."""
+    m = recipe.model
+    return replace(recipe, model=replace(m, vae=replace(m.vae, clip_latents="causal"),
+                                         geometry=replace(m.geometry, cross_view=True, feature_dtype="float32")))
+
+
+def make_stage1_step(recipe, model, data: dict, mode: str):
+    """One Stage-I optimiser step through the trainer's own objective (train/objective.py).
+
+    ``mode``: ``"frames"`` (the frozen encoders run in the step, as without a cache) or
+    ``"cached"`` (the batch carries ``video_latents`` / ``history_levels``, as a batch read from
+    ``wnm3d encode-frames`` rows does; computed once here, outside the timing).
+    """
+    from wnm3d_cli.train.objective import world_action_objective
+
+    optimizer = torch.optim.AdamW(model.trainable_parameters(), lr=recipe.sft.lr, betas=recipe.sft.betas,
+                                  eps=recipe.sft.eps, weight_decay=recipe.sft.weight_decay)
+    batch = dict(data)
+    if mode == "cached":
+        video = torch.cat([data["current"][:, None], data["future"]], dim=1).permute(0, 4, 1, 2, 3).float() / 127.5 - 1
+        batch["video_latents"] = model.encode_video(video)
+        del batch["future"]
+        if model.variant == "3d":
+            history = data["history"].permute(0, 4, 1, 2, 3).float() / 127.5 - 1
+            batch["history_levels"] = torch.stack(model.prefix_features(history), dim=2)
+            del batch["history"]
+    counter = iter(range(10**9))
+
+    def step() -> None:
+        loss, _ = world_action_objective(model, batch, seed=0, step=next(counter), sample_ids=list(range(len(data["t"]))))
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+
+    return step
+
+
+def stage1_batch(recipe, model, batch: int, generator: torch.Generator) -> dict:
+    """A loader-shaped Stage-I batch (uint8 frames, instruction strings), synthetic."""
+    m, h, w = recipe.model, recipe.sim.height, recipe.sim.width
+    words = "walk past the red sofa into the kitchen then turn left and stop by the fridge".split()
+    frames = lambda *lead: torch.randint(0, 256, (*lead, h, w, 3), generator=generator, dtype=torch.uint8)  # noqa: E731
+    actions = torch.zeros(batch, m.blocks * m.actions_per_block, m.action_width)
+    actions[..., : m.action_dims] = torch.rand(batch, actions.shape[1], m.action_dims, generator=generator) * 2 - 1
+    mask = torch.zeros(batch, m.action_width)
+    mask[:, : m.action_dims] = 1.0
+    return {"history": frames(batch, m.history), "current": frames(batch), "future": frames(batch, model.video_frames - 1),
+            "actions": actions, "action_mask": mask, "t": torch.arange(batch),
+            "instruction": [" ".join(words[: 4 + (i % len(words))]) for i in range(batch)]}
+
+
+def stage1_throughput(recipe, threads: int, batch: int, repeats: int) -> None:
+    """Stage-I samples per CPU-second: today's step (frozen encoders in the step, the recipe before
+    the cache), the same recipe's step without a cache, and with one; rounds interleave the three,
+    so each round's ratios are of one machine state."""
+    import statistics
+
+    torch.set_num_threads(threads)
+    today_recipe = uncached_recipe(recipe)
+    generator = torch.Generator().manual_seed(0)
+    today = build_model(today_recipe, "cpu", seed=0).train()
+    new = build_model(recipe, "cpu", seed=0).train()
+    data = stage1_batch(recipe, new, batch, generator)
+    steps = {"today": make_stage1_step(today_recipe, today, data, "frames"),
+             "uncached": make_stage1_step(recipe, new, data, "frames"),
+             "cached": make_stage1_step(recipe, new, data, "cached")}
+    for fn in steps.values():
+        fn()  # warm-up
+    rounds = []
+    for r in range(repeats):
+        cpu = {name: timed(fn, 1)[1] for name, fn in steps.items()}
+        row = {"workload": "stage1_round", "round": r, "threads": threads, "batch": batch,
+               **{f"{k}_samples_per_cpu_s": round(batch / v, 3) for k, v in cpu.items()},
+               "cached_over_today": round(cpu["today"] / cpu["cached"], 3),
+               "uncached_over_today": round(cpu["today"] / cpu["uncached"], 3)}
+        rounds.append(row)
+        print(json.dumps(row), flush=True)
+    ratios = [row["cached_over_today"] for row in rounds]
+    summary = {"workload": "stage1_samples_per_cpu_s", "recipe": recipe.name, "variant": recipe.model.variant,
+               "threads": threads, "batch": batch, "repeats": repeats,
+               **{f"{k}_median": statistics.median(row[f"{k}_samples_per_cpu_s"] for row in rounds)
+                  for k in steps},
+               "cached_over_today_median": statistics.median(ratios), "cached_over_today_min": min(ratios),
+               "cached_over_today_max": max(ratios),
+               "uncached_over_today_median": statistics.median(row["uncached_over_today"] for row in rounds),
+               "target_ratio": 2.0, "meets_target": statistics.median(ratios) >= 2.0}
+    print(json.dumps(summary), flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--recipe", default="cpu")
@@ -216,7 +315,13 @@ def main() -> None:
     parser.add_argument("--sample-batch", type=int, default=None, help="default: the recipe's grpo.condition_batch")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--workloads", default="train_step,train_step_dit,sample,policy_step")
+    parser.add_argument("--stage1-repeats", type=int, default=5, help="rounds of the stage1 comparison")
     args = parser.parse_args()
+    if args.workloads == "stage1":  # the per-frame cache's throughput figure only (issue 22)
+        recipe = load_recipe(args.recipe, args.variant)
+        for threads in [int(t) for t in args.threads.split(",")]:
+            stage1_throughput(recipe, threads, args.train_batch or recipe.sft.batch_size, args.stage1_repeats)
+        return
 
     recipe = load_recipe(args.recipe, args.variant)
     model = build_model(recipe, "cpu", seed=0).train()

@@ -17,12 +17,17 @@ against how far it moves for a new noise seed. A policy that ignores its instruc
 under the permutation than under new noise.
 
 Stopping: at each demonstration's last frame the expert's whole future is zero motion, so the
-harness's STOP rule (`stop_cut`) should fire on the first chunk there. The probe prints how often
-it does and how far the chunk would still move. A policy that does not stop even on the expert's
-own final view is unlikely to stop near a goal it reached by itself.
+harness's STOP rule (`stop_cut`) should stop the first chunk there before it moves
+(`harness.stops_at_once`). The probe prints how often it does and how far the chunk would still
+move. A policy that does not stop even on the expert's own final view is unlikely to stop near a
+goal it reached by itself.
+
+The report's learnability probe (`wnm3d probe`, `wnm3d_cli.rollout.probe`) asks the STOP and
+yaw-sign questions of every checkpoint on the frozen seen/unseen splits' demonstrations; with
+``--splits`` this script asks them there too, under both guidance settings.
 
     .venv/bin/python benchmarks/probe_policy.py --policy runs/cpu/ckpt/3d/stage1 \
-        --data runs/cpu/data/astar [--episodes 48] [--seed 0] [--json]
+        --data runs/cpu/data/astar [--episodes 48] [--seed 0] [--json] [--splits]
 """
 
 from __future__ import annotations
@@ -35,7 +40,7 @@ import numpy as np
 
 from wnm3d_cli.data.loader import history_indices
 from wnm3d_cli.data.reader import DatasetReader
-from wnm3d_cli.rollout.harness import stop_cut
+from wnm3d_cli.rollout.harness import stops_at_once
 from wnm3d_cli.rollout.policy import PlanRequest, WnmPolicy, inspect_policy
 from wnm3d_cli.sim.geometry import local_increments
 
@@ -68,7 +73,7 @@ def first_chunks(policy: WnmPolicy, requests) -> np.ndarray:
 def stopping(blocks: np.ndarray, policy: WnmPolicy) -> dict:
     """How often the harness's STOP rule fires on these first chunks, and how far they move in XY."""
     path = np.hypot(blocks[..., 0], blocks[..., 1]).sum(axis=1)
-    stops = [stop_cut(b, policy.recipe.eval)[1] is not None for b in blocks]
+    stops = [stops_at_once(b, policy.recipe.eval) for b in blocks]
     return {"states": int(len(blocks)), "stop_rate": float(np.mean(stops)),
             "xy_path_median_m": float(np.median(path)), "xy_path_min_m": float(path.min())}
 
@@ -91,6 +96,8 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=48)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", action="store_true")
+    parser.add_argument("--splits", action="store_true",
+                        help="also the report's probe on the frozen splits' demonstrations, both guidance settings")
     args = parser.parse_args()
 
     spec = inspect_policy(args.policy)
@@ -128,6 +135,14 @@ def main() -> None:
         "yaw_shift_new_noise": yaw_shift(renoised),
         "expert_yaw_spread": float(np.abs(expert_yaw - expert_yaw.mean()).mean()),
     }
+    if args.splits:
+        from wnm3d_cli.rollout.policy import PolicyAgent
+        from wnm3d_cli.rollout.probe import probe_agent
+
+        for guide in (own, not own):
+            recipe = dataclasses.replace(base.recipe, flow=dataclasses.replace(base.recipe.flow, guide_actions=guide))
+            agent = PolicyAgent(WnmPolicy(base.model, base.normalizer, recipe, base.device), recipe.eval.seed)
+            report[f"splits guide_actions={str(guide).lower()}"] = probe_agent(agent, recipe, episodes=args.episodes)["splits"]
     if args.json:
         print(json.dumps(report, indent=2))
         return
@@ -142,6 +157,11 @@ def main() -> None:
                 sign = "n/a" if r["yaw_sign"] is None else f"{r['yaw_sign']:.2f}"
                 print(f"  {key:20s} {kind:6s} yaw sign {sign} (of {r['turns']} turns)  yaw corr {r['yaw_corr']:+.2f}"
                       f"  fwd |err| {r['fwd_abs_err_m']:.2f} m")
+    for key, splits in report.items():
+        if key.startswith("splits "):
+            for split, r in splits.items():
+                print(f"  {key[7:]:20s} {split:6s} STOP at end {r['stop_at_end']}, false STOP {r['false_stop']} "
+                      f"(of {r['far_states']}), yaw sign {r['yaw_sign']} (of {r['turn_states']})")
     s = report["instruction_sensitivity"]
     print(f"  t = 0 yaw moves {s['yaw_shift_permuted_instructions']:.2f} rad under permuted instructions, "
           f"{s['yaw_shift_new_noise']:.2f} under new noise (expert spread {s['expert_yaw_spread']:.2f})")

@@ -24,7 +24,8 @@ from wnm3d_cli.models.bc import area_downsample, build_bc_model
 from wnm3d_cli.recipe import load_recipe, recipe_from_dict
 from wnm3d_cli.rollout.agents import BC_AGENT, BcAgent, build_agent, inspect_bc
 from wnm3d_cli.rollout.harness import HORIZON, FrameSource, Observation, stop_cut
-from wnm3d_cli.train.bc import BcFrames, BcSettings, BcTrainer, remaining_route_m, stop_labels
+from wnm3d_cli.data.loader import remaining_route
+from wnm3d_cli.train.bc import BcFrames, BcSettings, BcTrainer, stop_labels
 from wnm3d_cli.train.checkpoint import open_checkpoint, save_checkpoint
 
 WNM3D = [sys.executable, "-m", "wnm3d_cli.cli"]
@@ -90,7 +91,7 @@ def log(out: Path) -> list[dict]:
 
 def test_stop_label_is_the_remaining_route_against_the_radius():
     route = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [1.0, 2.0], [1.0, 2.5]])
-    assert remaining_route_m(route).tolist() == [3.5, 2.5, 1.5, 0.5, 0.0]
+    assert remaining_route(route).tolist() == [3.5, 2.5, 1.5, 0.5, 0.0]
     assert stop_labels(route, 1.5).tolist() == [0.0, 0.0, 1.0, 1.0, 1.0]
     assert stop_labels(route, 0.0).tolist() == [0.0, 0.0, 0.0, 0.0, 1.0]  # the last frame always stops
     assert stop_labels(route[:1], 1.5).tolist() == [1.0]
@@ -202,7 +203,7 @@ def test_the_agent_stops_when_the_stop_head_fires_and_returns_the_block_otherwis
     expert = agent.normalizer.denormalize(unit)  # as clipped to the training range
     with torch.no_grad():
         agent.model.action_head.weight.zero_()
-        agent.model.action_head.bias.copy_(torch.from_numpy(unit.reshape(-1)))
+        agent.model.action_head.bias.copy_(torch.from_numpy(np.tile(unit.reshape(-1), recipe.bc.modes)))  # every candidate
         agent.model.stop_head.weight.zero_()
         agent.model.stop_head.bias.fill_(-20.0)
     go = agent.act(_observation(recipe))
@@ -320,8 +321,50 @@ def test_the_default_network_is_small():
     assert sum(p.numel() for p in model.parameters()) < 1_000_000
     views = torch.zeros(2, recipe.bc.views, recipe.bc.height, recipe.bc.width, 3, dtype=torch.uint8)
     ids = torch.zeros(2, recipe.model.dit.text_len, dtype=torch.long)
-    actions, stop = model(views, ids, ids != 0)
-    assert actions.shape == (2, recipe.model.actions_per_block, recipe.model.action_dims) and stop.shape == (2,)
+    actions, logits, stop = model(views, ids, ids != 0)
+    modes = recipe.bc.modes
+    assert actions.shape == (2, modes, recipe.model.actions_per_block, recipe.model.action_dims)
+    assert logits.shape == (2, modes) and stop.shape == (2,)
+
+
+class _FixedHeads(torch.nn.Module):
+    """Candidates, logits and stop logits given outright, for the loss's hand-computed values."""
+
+    def __init__(self, actions, logits, stop):
+        super().__init__()
+        self.out = (actions, logits, stop)
+
+    def forward(self, views, ids, mask):
+        return self.out
+
+
+def test_the_action_loss_fits_only_the_closest_candidate():
+    from wnm3d_cli.train.bc import bc_loss
+
+    target = torch.tensor([[[1.0, 0.0]], [[0.0, -1.0]]])  # 2 rows, N_a = 1, 2 dims
+    left, right = torch.tensor([[1.0, 0.0]]), torch.tensor([[0.0, -1.0]])
+    # row 0 is closest to candidate 0 (error 0 against 1), row 1 to candidate 1 (error 0.5 per dim squared)
+    actions = torch.stack([torch.stack([left, right]), torch.stack([left, right + 0.5])])
+    logits = torch.tensor([[0.0, 0.0], [0.0, 2.0]])
+    stop = torch.zeros(2)
+    batch = {"views": None, "ids": None, "mask": None, "actions": target, "stop": torch.tensor([0.0, 1.0])}
+    loss, terms = bc_loss(_FixedHeads(actions, logits, stop), batch, stop_weight=2.0)
+    action = (0.0 + 0.25) / 2  # row 1's winner: candidate 1, squared error 0.25 on each dim
+    mode = (np.log(2.0) + np.log1p(np.exp(-2.0))) / 2  # cross-entropy of winners 0 and 1
+    stop_bce = np.log(2.0)
+    assert terms["action_loss"] == pytest.approx(action) and terms["mode_loss"] == pytest.approx(mode)
+    assert float(loss) == pytest.approx(action + mode + 2.0 * stop_bce)
+    one = _FixedHeads(actions[:, :1], torch.zeros(2, 1), stop)  # one mode: the plain MSE, no mode term
+    loss1, terms1 = bc_loss(one, batch, stop_weight=0.0)
+    assert terms1["mode_loss"] == 0.0 and float(loss1) == pytest.approx(float(((actions[:, 0] - target) ** 2).mean()))
+
+
+def test_the_agent_executes_the_most_likely_candidate():
+    from wnm3d_cli.models.bc import most_likely_block
+
+    actions = torch.arange(2 * 3 * 1 * 2, dtype=torch.float32).reshape(2, 3, 1, 2)
+    logits = torch.tensor([[0.0, 5.0, 1.0], [3.0, 3.0, -1.0]])
+    assert torch.equal(most_likely_block(actions, logits), torch.stack([actions[0, 1], actions[1, 0]]))
 
 
 def test_film_lets_the_instruction_steer_the_view_features():

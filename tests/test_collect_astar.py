@@ -63,6 +63,40 @@ def test_killed_run_resumes_to_the_same_bytes(dataset, tmp_path):
     assert "nothing to do" in again.stderr
 
 
+def _group_gone(pgid: int, within_s: float) -> bool:
+    deadline = time.time() + within_s
+    while time.time() < deadline:
+        try:
+            os.killpg(pgid, 0)
+        except ProcessLookupError:
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_ctrl_c_stops_the_worker_pool_at_once_and_the_run_resumes(dataset, tmp_path):
+    """Issue 23: Ctrl-C with --workers 2 went on for 19 s and wrote 118 of 120 shards. Now the pool
+    stops within about a second with one line, and the rerun gives an uninterrupted run's bytes."""
+    out = tmp_path / "interrupted"
+    proc = subprocess.Popen([*WNM3D, "collect-astar", "--tasks", str(TASKS), "--out", str(out), "--recipe", "smoke",
+                             "--workers", "2"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and not any((out / "episodes").glob("shard-*.parquet")):
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGINT)  # a terminal's Ctrl-C: the whole foreground group, workers too
+    sent = time.time()
+    _, err = proc.communicate(timeout=60)
+    assert time.time() - sent < 2.5, time.time() - sent
+    assert proc.returncode == 130 and "Traceback" not in err, err
+    assert err.strip().splitlines() == ["error: interrupted (SIGINT); what was finished is kept: run the same command "
+                                        "again to resume"], err
+    assert _group_gone(proc.pid, within_s=2.0)  # no worker outlived it (multiprocessing's tracker ends too)
+    assert not (out / "meta/info.json").exists() and not (out / ".wnm3d.lock").exists()
+    run("collect-astar", "--tasks", TASKS, "--out", out, "--recipe", "smoke", "--workers", "2")
+    assert digests(out) == digests(dataset)
+
+
 def test_split_across_machines_gives_the_same_bytes(dataset, tmp_path):
     out = tmp_path / "split"
     first = run("collect-astar", "--tasks", TASKS, "--out", out, "--shard-index", 1, "--num-shards", 2)

@@ -112,6 +112,11 @@ def test_the_chain_builds_the_whole_ablation_and_its_report(clean):
     assert names == ["grpo_diagnostics.png", "sr_spl_by_stage.png", "training_curves.png", "trajectories.png"]
     text = (clean / "results" / "REPORT.md").read_text()
     assert "Not run yet" not in text and "## Table 1" in text and "## Table 2" in text
+    # `report` probed every checkpoint (smoke: one demonstration a split, its last frame among the states)
+    probes = summary["probes"]
+    assert all(probes[v][c][s]["end_states"] == 1 for v in VARIANTS for c in CONFIGS for s in SPLITS)
+    assert probes["baselines"]["bc"]["seen"]["end_states"] == 1 and "## Learnability probe" in text
+    assert summary["training"]["3d"]["stage1"]["stop_labels"]["samples"] == 32  # 16 tasks x 2 epochs
 
 
 def test_a_finished_chain_is_left_alone(clean):

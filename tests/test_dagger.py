@@ -244,6 +244,36 @@ def test_chunk_samples_match_a_hand_check(dataset, tables, recipe):
     assert np.array_equal(ds[i]["actions"].numpy(), s["actions"].numpy())
 
 
+def test_chunk_rows_in_the_goal_region_get_the_stop_target(dataset, tables, recipe):
+    from wnm3d_cli.data.dagger import ChunkSamples, chunk_in_goal_region
+    from wnm3d_cli.data.loader import SampleSpec, stop_label_share
+    from wnm3d_cli.data.reader import DatasetReader
+
+    assert chunk_in_goal_region([[0.25, 0, 0], [0.25, 0, 0.1], [0, 0, 0]], 0.5)
+    assert not chunk_in_goal_region([[0.25, 0, 0], [0.3, 0.4, 0]], 0.5)  # 0.25 + 0.5 m
+    assert not chunk_in_goal_region([[0, 0, 0]], 0.0)  # off
+    reader = DatasetReader(dataset, recipe=recipe, kinds=("dagger",))
+    norm = reader.normalizer(4.0, 32)
+    path = [float(np.hypot(*np.array(r["expert_actions"])[:, :2].T).sum()) for r in tables["chunks"]]
+    radius = float(np.median(path))  # some rows inside, some outside
+    ds = ChunkSamples(reader, SampleSpec(recipe.model.history, 32, norm, stop_region_m=radius), seed=0)
+    plain = ChunkSamples(reader, SampleSpec(recipe.model.history, 32, norm), seed=0)
+    inside = [i for i, p in enumerate(path) if p <= radius]
+    outside = [i for i, p in enumerate(path) if p > radius]
+    assert inside and outside
+    s = ds[inside[0]]
+    assert np.array_equal(s["actions_raw"].numpy(), np.zeros((32, 3), np.float32))
+    assert np.array_equal(s["future"].numpy(), np.repeat(s["current"].numpy()[None], 32, axis=0))
+    o, p = ds[outside[0]], plain[outside[0]]
+    assert all(np.array_equal(o[k].numpy(), p[k].numpy()) for k in ("future", "actions", "history"))
+    # every goal-region row now says STOP at once; the others only where the expert itself stops
+    cfg = recipe.eval
+    expert_stops = [np.hypot(*np.array(r["expert_actions"])[: cfg.execute_actions, :2].T).sum()
+                    < cfg.stop_translation_m for r in tables["chunks"]]
+    want = sum(1 for i in range(len(path)) if i in inside or expert_stops[i])
+    assert stop_label_share([ds], 2, cfg) == {"samples": 2 * len(path), "stop": 2 * want, "share": want / len(path)}
+
+
 def test_an_unplannable_state_is_recorded_and_skipped(monkeypatch, recipe):
     from wnm3d_cli.data import dagger
     from wnm3d_cli.expert import Unreachable
@@ -361,7 +391,8 @@ def test_a_learned_policy_checkpoint_visits_the_states(tmp_path, recipe_file, mo
     assert exit_info.value.code in (0, None), capsys.readouterr().err
     info = json.loads((out / "meta/info.json").read_text())
     assert info["policy"]["kind"] == "checkpoint" and info["policy"]["step"] == 12
-    assert info["policy"]["name"] == str(ckpt.resolve()) and info["policy"]["recipe_hash"] == recipe.hash
+    # the records name the checkpoint relative to the dataset, so a run folder moved whole resumes (issue 23)
+    assert info["policy"]["name"] == "../stage1/final" and info["policy"]["recipe_hash"] == recipe.hash
     assert json.loads((out / "meta/stats.json").read_text())["action"] == stats  # the lineage's normalisation
     assert json.loads((out / "meta/manifest.json").read_text())["batch_size"] == 2
     chunks = pq.read_table(out / "chunks").to_pylist()
@@ -370,5 +401,5 @@ def test_a_learned_policy_checkpoint_visits_the_states(tmp_path, recipe_file, mo
     frames = pq.read_table(out / "frames").num_rows
     assert frames == 1 + sum(c["executed"] for c in chunks)
     for row in chunks:
-        assert row["policy"] == str(ckpt.resolve()) and row["policy_step"] == 12
+        assert row["policy"] == "../stage1/final" and row["policy_step"] == 12
         assert row["policy_recipe_hash"] == recipe.hash and len(row["policy_actions"]) == 32

@@ -91,3 +91,75 @@ def test_sample_time_is_reproducible_and_varies_with_epoch():
     draws = [sample_time(0, e, 7, 50) for e in range(20)]
     assert draws == [sample_time(0, e, 7, 50) for e in range(20)]
     assert len(set(draws)) > 5 and all(0 <= d < 50 for d in draws)
+
+
+# ---- STOP-aware samples (sft.stop_region_m, sft.stop_fraction; issue 22) --------------------------
+
+STRAIGHT = np.array([[0.25 * j, 0.0, 0.0] for j in range(9)])  # 2 m along +x, 0.25 m a frame
+
+
+def test_remaining_route_and_the_goal_region_by_hand():
+    from wnm3d_cli.data.loader import goal_region_start, remaining_route
+
+    np.testing.assert_allclose(remaining_route(STRAIGHT), [2.0, 1.75, 1.5, 1.25, 1.0, 0.75, 0.5, 0.25, 0.0])
+    assert goal_region_start(STRAIGHT, 0.5) == 6  # 0.5 m left at frame 6: inside (<=)
+    assert goal_region_start(STRAIGHT, 0.6) == 6
+    assert goal_region_start(STRAIGHT, 0.0) == 9  # off: no frame
+    assert goal_region_start(STRAIGHT, 5.0) == 0
+    turn = np.array([[0, 0, 0], [0, 0, 0.5], [0.25, 0, 0.5]])  # an in-place turn moves nothing
+    np.testing.assert_allclose(remaining_route(turn), [0.25, 0.25, 0.0])
+
+
+def test_a_goal_region_state_gets_zero_motion_and_a_static_future():
+    spec = SampleSpec(history=2, horizon=4, normalizer=NORM, stop_region_m=0.5)
+    inside = build_sample(STRAIGHT, 6, spec)
+    assert inside["goal_region"] and inside["future_index"].tolist() == [6, 6, 6, 6]
+    np.testing.assert_array_equal(inside["actions_raw"], np.zeros((4, 3)))
+    np.testing.assert_allclose(inside["actions"][:, :3], NORM.normalize(np.zeros((4, 3)))[:, :3])
+    # outside the region the sample is the paper's, bit for bit
+    outside, plain = build_sample(STRAIGHT, 5, spec), build_sample(STRAIGHT, 5, SampleSpec(2, 4, NORM))
+    assert not outside["goal_region"]
+    for key in ("future_index", "actions_raw", "actions", "history_index"):
+        np.testing.assert_array_equal(outside[key], plain[key])
+    np.testing.assert_allclose(outside["actions_raw"][:, 0], [0.25, 0.25, 0.25, 0.0])
+    # the last frame's target is the same with the region off: the padding is a STOP already
+    last, off = build_sample(STRAIGHT, 8, spec), build_sample(STRAIGHT, 8, SampleSpec(2, 4, NORM))
+    np.testing.assert_array_equal(last["future_index"], off["future_index"])
+    np.testing.assert_array_equal(last["actions_raw"], off["actions_raw"])
+
+
+def test_stop_fraction_draws_the_region_that_often_and_stays_deterministic():
+    # without a fraction the draw is the uniform one of before
+    assert [sample_time(3, e, 11, 40, 30, 0.0) for e in range(5)] == [sample_time(3, e, 11, 40) for e in range(5)]
+    draws = np.array([sample_time(0, 0, ep, 40, 30, 0.25) for ep in range(4000)])
+    assert draws.min() >= 0 and draws.max() < 40
+    # P(region) = 0.25 + 0.75 * 10/40 = 0.4375; 4,000 draws: standard error 0.008
+    assert abs(np.mean(draws >= 30) - 0.4375) < 0.03
+    assert draws.tolist() == [sample_time(0, 0, ep, 40, 30, 0.25) for ep in range(4000)]
+
+
+def test_stop_label_share_counts_what_training_draws():
+    from types import SimpleNamespace
+
+    from wnm3d_cli.data.loader import TrajectorySamples, stop_label_share
+    from wnm3d_cli.recipe import EvalConfig
+
+    class _Reader:  # a 9-frame straight route (episode 0) and a 3-frame one (episode 1)
+        poses_by = {0: STRAIGHT, 1: STRAIGHT[:3]}
+        episodes = SimpleNamespace(column=lambda name: SimpleNamespace(
+            to_pylist=lambda: {"num_frames": [9, 3], "instruction": ["a", "b"]}[name]))
+
+        def episode_indices(self):
+            return [0, 1]
+
+        def poses(self, e):
+            return self.poses_by[e]
+
+    cfg = EvalConfig()  # STOP: the first 8 actions translate less than 0.15 m
+    for region, fraction in ((0.0, 0.0), (1.0, 0.0), (1.0, 0.5)):
+        ds = TrajectorySamples(_Reader(), SampleSpec(2, 32, NORM, region, fraction), seed=4)
+        times = [[ds.time_at(i, e) for i in range(2)] for e in range(6)]
+        # by hand: a STOP target is the last frame, or (with the region) 1 m or less of route left
+        left = {0: 2.0 - 0.25 * np.arange(9), 1: 0.5 - 0.25 * np.arange(3)}
+        stops = sum(bool(left[i][t] == 0 or left[i][t] <= region) for row in times for i, t in enumerate(row))
+        assert stop_label_share([ds], 6, cfg) == {"samples": 12, "stop": stops, "share": stops / 12}

@@ -122,3 +122,24 @@ def test_aggregate_edge_cases(world):
     assert agg["infinite_ne"] == 1 and agg["NE"] == pytest.approx(2.0) and agg["SR"] == pytest.approx(0.5)
     with pytest.raises(UserError):
         episode_metrics(np.zeros((0, 2)), True, field)
+
+
+def test_wilson_interval_by_hand():
+    from wnm3d_cli.metrics import wilson_interval
+
+    # 3 of 4, z = 1.96: centre (0.75 + 3.8416/8) / (1 + 3.8416/4) = 1.2302 / 1.9604,
+    # half 1.96 * sqrt(0.75 * 0.25 / 4 + 3.8416 / 64) / 1.9604
+    lo, hi = wilson_interval(3, 4, z=1.96)
+    centre, half = 1.2302 / 1.9604, 1.96 * math.sqrt(0.046875 + 0.060025) / 1.9604
+    assert lo == pytest.approx(centre - half, abs=1e-12) and hi == pytest.approx(centre + half, abs=1e-12)
+    assert (round(lo, 4), round(hi, 4)) == (0.3006, 0.9544)
+    # 0 of 30 (the cpu recipe's old per-split count): [0, z^2 / (n + z^2)], not a zero-width interval
+    lo, hi = wilson_interval(0, 30)
+    assert lo == 0.0 and hi == pytest.approx(1.959963984540054 ** 2 / (30 + 1.959963984540054 ** 2))
+    assert wilson_interval(30, 30)[1] == 1.0 and wilson_interval(30, 30)[0] == pytest.approx(1 - hi)
+    assert wilson_interval(0, 3) == (0.0, pytest.approx(0.5614970317550454))  # smoke: 3 episodes a split
+    # 30 of 100: 0.2189 .. 0.3958 (the "about 8 points" of standard error near 30 %)
+    assert tuple(round(v, 4) for v in wilson_interval(30, 100)) == (0.2189, 0.3958)
+    assert wilson_interval(0, 0) is None
+    with pytest.raises(UserError):
+        wilson_interval(5, 4)

@@ -342,7 +342,8 @@ def test_evaluate_policy_writes_results_plots_and_videos(evaluated, ckpts):
 
     out, proc = evaluated
     run = json.loads((out / "run.json").read_text())
-    assert run["agent"] == "policy" and run["policy"]["path"] == str(ckpts[0].resolve())
+    assert run["agent"] == "policy" and "path" not in run["policy"] and run["policy"]["fingerprint"]
+    assert (out / run["policy_path"]).resolve() == ckpts[0].resolve()  # a record, relative to the results
     assert run["policy"]["step"] == 0 and run["policy"]["variant"] == "3d" and run["policy"]["recipe_hash"]
     rows = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
     assert sorted(r["episode_id"] for r in rows) == ["easy-seen-00000", "easy-seen-00001"]  # smoke's level
@@ -404,7 +405,7 @@ def test_missing_checkpoint_and_stale_out_are_refused_and_leave_results(evaluate
     before = _files(out)
     proc = cli("evaluate", "--policy", tmp_path / "nothing", "--episodes", 1, "--out", out)
     assert proc.returncode == 2 and "no checkpoint" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
-    # the same weights and recipe from another checkpoint folder is another evaluation
+    # the same weights and recipe with other action statistics is another evaluation
     proc = cli("evaluate", "--policy", ckpts[1], "--recipe", ckpts[2], "--episodes", 2, "--out", out)
     assert proc.returncode == 2 and "another evaluation" in proc.stderr and "policy" in proc.stderr
     assert "Traceback" not in proc.stderr

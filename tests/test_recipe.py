@@ -72,3 +72,26 @@ def test_malformed_and_missing_files(tmp_path):
         load_recipe(bad)
     with pytest.raises(UserError, match="recipe file not found"):
         load_recipe(tmp_path / "nope.toml")
+
+
+def test_the_paper_keeps_its_values_where_the_embedded_recipes_deviate():
+    """Issue 22: STOP-aware samples, the balanced action loss and video-only guidance in cpu/smoke."""
+    from wnm3d_cli.recipe import recipe_from_dict
+
+    paper = load_recipe("paper")
+    assert paper.flow.action_loss_reduction == "all" and paper.flow.action_loss_weight == 1.0
+    assert not paper.flow.guide_actions and paper.sft.stop_region_m == 0.0 and paper.sft.stop_fraction == 0.0
+    for name in ("cpu", "smoke"):
+        r = load_recipe(name)
+        assert r.flow.action_loss_reduction == "valid" and r.flow.action_loss_weight == 1.0, name
+        assert not r.flow.guide_actions and (r.sft.stop_region_m, r.sft.stop_fraction) == (2.0, 0.1), name
+    cpu = load_recipe("cpu")
+    assert cpu.eval.seen_episodes == cpu.eval.unseen_episodes == 100
+    for table, key in (({"sft": {"stop_fraction": 1.0}}, "sft.stop_fraction"),
+                       ({"sft": {"stop_region_m": 7.0}}, "sft.stop_region_m"),  # 28 actions of 0.25 m
+                       ({"sft": {"stop_region_m": -1.0}}, "sft.stop_region_m"),
+                       ({"eval": {"probe_episodes": -1}}, "eval.probe_episodes"),
+                       ({"flow": {"action_loss_reduction": "sum"}}, "flow.action_loss_reduction")):
+        with pytest.raises(UserError, match=key.replace(".", r"\.")):
+            recipe_from_dict(table)
+    assert recipe_from_dict({"sft": {"stop_region_m": 6.9, "stop_fraction": 0.5}}).sft.stop_fraction == 0.5

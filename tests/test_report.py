@@ -102,9 +102,10 @@ def test_tables_hold_our_values_in_paper_units_and_the_papers_beside(partial_run
     assert result.report == partial_run / "results" / "REPORT.md" and result.summary.name == "summary.json"
     # Table 1: methods x (TL NE OS SR SPL) x (seen, unseen); 3d full curriculum seen only, SPL unscoreable
     (wnm3d,) = table_rows(text, "**WNM-3D** (ours, full curriculum)")
-    assert wnm3d[1:] == ["5.00", "2.00", "75.0", "75.0", "n/a"] + ["-"] * 5
+    # OS and SR carry their 95 % Wilson interval over the 4 scored episodes: 3 of 4 is 30.1-95.4 %
+    assert wnm3d[1:] == ["5.00", "2.00", "75.0 (30.1–95.4)", "75.0 (30.1–95.4)", "n/a"] + ["-"] * 5
     (oracle,) = table_rows(text, "Oracle (A* expert)")
-    assert oracle[4] == "100.0" and oracle[9] == "100.0"
+    assert oracle[4] == "100.0 (51.0–100.0)" and oracle[9] == "100.0 (51.0–100.0)"
     (ref,) = table_rows(text, "*WNM-3D, paper*")
     assert ref[1:] == [f"*{v}*" for v in ("10.6", "1.9", "94.2", "88.7", "80.9", "10.2", "4.1", "62.2", "53.5", "46.6")]
     # Table 2: eight configurations, each with the paper's row below it
@@ -112,7 +113,7 @@ def test_tables_hold_our_values_in_paper_units_and_the_papers_beside(partial_run
     assert len(rows3d) == 4 and len(table_rows(text, "WNM-2D", 15)) == 4
     stage1 = rows3d[0]
     assert stage1[1:5] == ["✓", "", "", "ours (`stage1`)"]
-    assert stage1[5:10] == ["3.14", "1.00", "50.0", "25.0", "12.3"]
+    assert stage1[5:10] == ["3.14", "1.00", "50.0 (15.0–85.0)", "25.0 (4.6–69.9)", "12.3"]
     assert rows3d[2][1:4] == ["✓", "", "✓"] and rows3d[3][1:4] == ["✓", "✓", "✓"]
     assert "*56.7*" in text and "*47.1*" in text  # the paper's 3d Stage-I and A* -> GRPO seen SR
     # every table line has as many cells as its header
@@ -144,8 +145,8 @@ def test_table1_shows_the_bc_baseline_among_the_agents(partial_run):
     assert not [m for m in summary["missing"] if "bc" in m]
     assert summary["recipe_hashes"] == {"3d": "hash-3d", "agents": "hash-baselines"}  # a checkpoint without a variant
     text = write_report(partial_run).report.read_text()
-    (bc,) = table_rows(text, "BC (same data, same budget)")
-    assert bc[4] == "40.0" and bc[9] == "25.0"
+    (bc,) = table_rows(text, "BC (same data, same budget)", 11)  # Table 1 (the probe table has one too)
+    assert bc[4].startswith("40.0 (") and bc[9] == "25.0 (4.6–69.9)"
     first = [line.split("|")[1].strip() for line in text.split("## Table 1")[1].splitlines() if line.startswith("| ")]
     assert first[1:6] == ["Random agent", "Forward agent", "Oracle (A* expert)", "BC (same data, same budget)",
                           "**WNM-2D** (ours, full curriculum)"]
@@ -199,10 +200,37 @@ def test_training_and_grpo_summaries(partial_run):
     g = summary["training"]["3d"]["stage3"]
     assert g["kind"] == "grpo" and g["final"]["nav_reward_mean"] == pytest.approx(0.5)
     assert summary["training"]["2d"]["stage3"] == {"kind": "grpo", "finished": False, "total_steps": None,
-                                                   "logged_steps": 0, "final": {}, "first": {}}
+                                                   "logged_steps": 0, "final": {}, "first": {}, "stop_labels": None}
     text = write_report(partial_run).report.read_text()
     (row,) = [r for r in table_rows(text, "WNM-3D", 10) if r[1] == "`stage3`"]
     assert row[2] == "5" and row[3] == "0.500 / 0.500 / 0.500" and row[8] == "0.000 / 0.250"
+
+
+def test_stop_label_share_and_the_probe_table(partial_run):
+    final = partial_run / "ckpt" / "3d" / "stage1" / "final" / "config.json"
+    final.write_text(json.dumps({"step": 10, "stop_labels": {"samples": 32, "stop": 12, "share": 0.375}}))
+    probe = {"format": "wnm3d-probe/1", "far_m": 5.0, "turn_rad": 0.3, "splits": {
+        "seen": {"episodes": 8, "end_states": 8, "stop_at_end": 0.875, "far_states": 10, "false_stop": 0.1,
+                 "turn_states": 4, "yaw_sign": 0.75, "unplanned": 0},
+        "unseen": {"episodes": 8, "end_states": 8, "stop_at_end": 0.5, "far_states": 0, "false_stop": None,
+                   "turn_states": 5, "yaw_sign": 0.4, "unplanned": 0}}}
+    for rel in ("3d/stage1", "baselines/bc"):
+        (partial_run / "results" / rel).mkdir(parents=True, exist_ok=True)
+        (partial_run / "results" / rel / "probe.json").write_text(json.dumps(probe))
+    summary = collect(partial_run)
+    assert summary["training"]["3d"]["stage1"]["stop_labels"] == {"samples": 32, "stop": 12, "share": 0.375}
+    assert summary["probes"]["3d"]["stage1"]["seen"]["stop_at_end"] == 0.875
+    assert summary["probes"]["2d"]["stage1"] is None and summary["probes"]["baselines"]["bc"]["unseen"]["yaw_sign"] == 0.4
+    text = write_report(partial_run).report.read_text()
+    (train,) = [r for r in table_rows(text, "WNM-3D", 9) if r[1] == "`stage1`"]
+    assert train[-1] == "37.5 (32)"
+    assert "more than 5 m of expert route left" in text
+    (row,) = [r for r in table_rows(text, "WNM-3D", 8) if r[1] == "`stage1`"]
+    assert row[2:] == ["87.5 (8)", "10.0 (10)", "75.0 (4)", "50.0 (8)", "n/a (0)", "40.0 (5)"]
+    (bc,) = table_rows(text, "BC (same data, same budget)", 8)
+    assert bc[1] == "`bc`" and bc[2] == "87.5 (8)"
+    (missing,) = [r for r in table_rows(text, "WNM-2D", 8) if r[1] == "`stage2`"]
+    assert missing[2:] == ["-"] * 6
 
 
 # ---- figures, determinism, trajectories -----------------------------------------------------------------

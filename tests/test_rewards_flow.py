@@ -209,5 +209,6 @@ def test_fit_flow_ridge_bad_inputs(astar, tmp_path):
         {b"wnm3d_schema_version": b"1", b"wnm3d_kind": b"dagger"})
     pq.write_table(table, fake / "chunks" / "shard-00000.parquet")
     proc = run("fit-flow-ridge", "--data", fake, "--out", tmp_path / "r.json")
-    assert proc.returncode == 2 and "future_images" in proc.stderr, proc.stderr
+    # refused when the dataset is opened: its episodes lack the dagger columns, its chunks future_images
+    assert proc.returncode == 2 and "lacks columns" in proc.stderr, proc.stderr
     assert not (tmp_path / "r.json").exists()

@@ -163,3 +163,45 @@ def test_foreign_inputs_are_refused(setup, tmp_path):
     final = SftTrainer(recipe, settings(root, tmp_path / "e")).run()
     with pytest.raises(UserError, match="WNM-3D checkpoint"):
         SftTrainer(two_d, settings(root, tmp_path / "f", init=final))
+
+
+def test_the_balanced_action_loss_divides_by_the_real_dims_only(setup, tmp_path):
+    """flow.action_loss_reduction on a real batch: "valid" is "all" times width / dims (32 / 3), the
+    video term untouched, the total their sum with lambda_a = 1 (issue 22, item 3)."""
+    from wnm3d_cli.train.objective import world_action_objective
+
+    root, recipe = setup
+    trainer = SftTrainer(recipe, settings(root, tmp_path / "loss"))
+    trainer.build()
+    batch, ids = trainer._batch(0)
+    out = {}
+    for reduction in ("all", "valid"):
+        trainer.model.recipe = replace(recipe, flow=replace(recipe.flow, action_loss_reduction=reduction))
+        with torch.no_grad():
+            loss, terms = world_action_objective(trainer.model, batch, seed=0, step=0, sample_ids=ids)
+        out[reduction] = (float(loss), terms)
+    m = recipe.model
+    (loss_all, all_), (loss_valid, valid) = out["all"], out["valid"]
+    assert valid["visual_loss"] == all_["visual_loss"]
+    assert valid["action_loss"] == pytest.approx(all_["action_loss"] * m.action_width / m.action_dims, rel=1e-5)
+    assert loss_valid == pytest.approx(valid["visual_loss"] + valid["action_loss"], rel=1e-6)
+    assert loss_all == pytest.approx(all_["visual_loss"] + all_["action_loss"], rel=1e-6)
+
+
+def test_the_run_records_its_stop_label_share(setup, tmp_path):
+    """sft.stop_region_m turns goal-region states into STOP targets; the run config counts them exactly."""
+    from wnm3d_cli.data.loader import build_sample, first_block_stops
+
+    root, recipe = setup
+    shares = {}
+    for region, fraction in ((0.0, 0.0), (2.0, 0.0), (2.0, 0.5)):
+        r = replace(recipe, sft=replace(recipe.sft, stop_region_m=region, stop_fraction=fraction))
+        trainer = SftTrainer(r, settings(root, tmp_path / f"{region}-{fraction}"))
+        labels = trainer.run_config["stop_labels"]
+        assert labels["samples"] == TASKS * trainer.epochs
+        (ds,) = trainer.datasets
+        by_hand = sum(first_block_stops(build_sample(ds.reader.poses(e), ds.time_at(i, epoch), ds.spec)["actions_raw"],
+                                        r.eval) for epoch in range(trainer.epochs) for i, e in enumerate(ds.episode_ids))
+        assert labels["stop"] == by_hand
+        shares[(region, fraction)] = labels["share"]
+    assert shares[(0.0, 0.0)] < min(shares[(2.0, 0.0)], shares[(2.0, 0.5)])  # 6 tasks: no finer order

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 import subprocess
 import sys
 from pathlib import Path
@@ -13,6 +14,7 @@ import torch
 from wnm3d_cli.cli.model_info import describe_model
 from wnm3d_cli.errors import UserError
 from wnm3d_cli.models.context import BOS, EOS, PAD, Context, ImageEncoder, TextEncoder, Tokenizer
+from wnm3d_cli.models.frame_features import clip_windows, round_features
 from wnm3d_cli.models.geometry import prepare_geometry_input
 from wnm3d_cli.models.world_model import build_model
 from wnm3d_cli.recipe import load_recipe
@@ -98,11 +100,19 @@ def test_end_to_end_velocity_cached_and_unconditional(variant):
     assert model.guided_velocity_fns(prefix, context, 1.0)[1] is None
 
 
+@pytest.mark.parametrize("per_frame", [True, False])
 @pytest.mark.parametrize("variant", ["3d", "2d"])
-def test_frozen_encoders_run_per_sample_with_the_batched_results(variant):
+def test_frozen_encoders_run_per_sample_with_the_batched_results(variant, per_frame):
     """encode_video / prefix_features split the batch into samples (cache-sized work on CPU): the
-    results are those of one batched call, and a row does not depend on its neighbours, bit for bit."""
+    results are those of one batched call, and a row does not depend on its neighbours, bit for bit.
+
+    ``per_frame``: smoke as it is (windowed clip latents, per-view float16 geometry, what the
+    per-frame cache holds); otherwise the paper's semantics (causal clip, cross-view geometry)."""
     recipe = load_recipe("smoke", variant)
+    if not per_frame:
+        m = recipe.model
+        recipe = replace(recipe, model=replace(m, vae=replace(m.vae, clip_latents="causal"), geometry=replace(
+            m.geometry, cross_view=True, feature_dtype="float32")))
     model = build_model(recipe, "cpu", seed=0)
     g = torch.Generator().manual_seed(0)
     h, w, m = recipe.sim.height, recipe.sim.width, recipe.model
@@ -111,12 +121,20 @@ def test_frozen_encoders_run_per_sample_with_the_batched_results(variant):
     close = dict(rtol=1e-4, atol=1e-5)
     with torch.no_grad():
         latents = model.encode_video(video)
-        torch.testing.assert_close(latents, model.vae.encode(video), **close)
+        if per_frame:  # each latent j >= 1 from its own window, V_0 from the first window
+            windows = [model.vae.encode(video[:, :, s]) for s in clip_windows(video.shape[2], m.vae.temporal_stride)]
+            reference = torch.cat([windows[0][:, :, :1], *(x[:, :, 1:] for x in windows)], dim=2)
+        else:
+            reference = model.vae.encode(video)
+        torch.testing.assert_close(latents, reference, **close)
         assert torch.equal(model.encode_video(video[1:2]), latents[1:2])
         features = model.prefix_features(history)
         if variant == "3d":
             frames = prepare_geometry_input(history.transpose(1, 2), m.geometry.image_size)
-            batched = model.geometry_encoder(frames, heads=False).levels
+            batched = [round_features(lv, m.geometry.feature_dtype)
+                       for lv in model.geometry_encoder(frames, heads=False).levels]
+            if per_frame:  # float16 features: one rounding step apart at most
+                close = dict(rtol=2e-3, atol=1e-4)
             assert len(features) == len(batched)
             for got, want, alone in zip(features, batched, model.prefix_features(history[2:])):
                 torch.testing.assert_close(got, want, **close)

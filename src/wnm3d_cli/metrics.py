@@ -103,3 +103,27 @@ def aggregate(results) -> dict:
         notes.append(f"{out['infinite_ne']} episode(s) ending at an infinite distance left out of NE")
     out["note"] = "; ".join(notes)
     return out
+
+
+def wilson_interval(successes: float, trials: int, z: float = 1.959963984540054) -> tuple[float, float] | None:
+    """The Wilson score interval (default 95 %) of a success rate: successes out of trials.
+
+    At the episode counts of the embedded recipes (30-100 a split) an SR of 30 % carries about
+    +-9 points of sampling error, and the normal approximation (p +- z sqrt(p (1 - p) / n)) collapses
+    to a zero-width interval at 0 % and 100 %; Wilson's stays inside [0, 1] and is honest at the
+    edges, so two stages' rates can be told apart or not at a glance. None when there is no trial.
+    """
+    n = int(trials)
+    if n <= 0:
+        return None
+    k = float(successes)
+    if not 0 <= k <= n:
+        raise UserError(f"{successes} successes out of {trials} trials")
+    p = k / n
+    z2 = z * z
+    centre = (p + z2 / (2 * n)) / (1 + z2 / n)
+    half = z * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n)) / (1 + z2 / n)
+    # at 0 and n successes the bound is exactly 0 or 1; the subtraction would leave a rounding residue
+    low = 0.0 if k == 0 else max(0.0, centre - half)
+    high = 1.0 if k == n else min(1.0, centre + half)
+    return low, high

@@ -62,6 +62,11 @@ class EvalConfig:
     stop_component_eps: float = 1e-3  # STOP at an action whose |components| are all at most this
     max_replans: int = 60  # cap on replanning steps per episode
     seed: int = 1140
+    # The learnability probe (`wnm3d probe`, rollout/probe.py; not in the paper): open-loop plans at
+    # three states of the expert's demonstration of each of the first N episodes per split
+    probe_episodes: int = 100
+    probe_far_m: float = 5.0  # false STOP: states with more expert route left than this
+    probe_turn_rad: float = 0.3  # yaw sign: states where the expert's first chunk turns more than this
 
 
 @dataclass(frozen=True)
@@ -95,6 +100,12 @@ class VaeConfig:
     ssim_weight: float = 0.2  # (1 - SSIM) term of the pretraining loss, beside L1
     pretrain_frames: int = 9  # clip length for pretraining (1 + 4k); the model is fully convolutional in time
     pretrain_crop: tuple[int, int] = (0, 0)  # random (height, width) crop for pretraining; (0, 0) = whole frame
+    # How the [I_t, future] clip becomes the flow target (issue 22, item 1). "causal": the whole clip
+    # at once (Wan2.2, the paper), so latent j depends on every frame before it and nothing is a
+    # function of one frame. "windowed": V_0 from I_t alone and latent j >= 1 from its own 1 + stride
+    # frames (4j-4 .. 4j), so every latent is a function of one (episode, start frame) and
+    # `wnm3d encode-frames` can cache it per frame (models/frame_features.py).
+    clip_latents: Literal["causal", "windowed"] = "causal"
     pretrain_steps: int = 0
     pretrain_batch: int = 8
     pretrain_lr: float = 1e-3
@@ -114,6 +125,14 @@ class GeometryConfig:
     levels: tuple[int, ...] = (4, 11, 17, 23)  # zero-based block outputs the adapter reads
     head_width: int = 256  # DPT depth-head feature width (VGGT's)
     camera_trunk: int = 4  # transformer blocks of the camera head over the K camera tokens
+    # Whether the aggregator's global blocks attend across views (VGGT, the paper). False makes them
+    # attend within each view, so a view's features are a function of that frame (and of whether it
+    # is the reference view 0) and can be cached per frame; cross-view mixing is then left to the
+    # trainable adapter (deformable 3-D sampling, temporal refinement) and to the camera head.
+    cross_view: bool = True
+    # The width the frozen features are rounded to before the adapter, cached or not ("float16"
+    # halves a per-frame cache; the adapter's per-level LayerNorm follows). "float32" changes nothing.
+    feature_dtype: Literal["float32", "float16"] = "float32"
     depth_grad_weight: float = 0.5  # log-depth gradient term beside the log-depth L1
     pose_weight: float = 1.0  # pose loss weight beside the depth loss
     pretrain_frames: int = 8  # views per pretraining sample (any K works at inference)
@@ -193,6 +212,11 @@ class FlowConfig:
     cfg_scale: float = 5.0
     cond_dropout: float = 0.1
     action_loss_weight: float = 1.0  # lambda_a
+    # How MSE_{w,M_a} is averaged. "all" is the paper's sentence read literally: padded action dims
+    # stay in the denominator, so with 3 of 32 dims real the action term counts at 3/32 of its
+    # per-dimension size beside the video's (issue 22, "Why" 4). "valid" divides by the real
+    # dimensions only (flow/loss.py), which balances the two terms without touching lambda_a.
+    action_loss_reduction: Literal["all", "valid"] = "all"
     # CFG on the action branch too (v_u + s (v_c - v_u)); the paper's code guides the video only
     guide_actions: bool = False
 
@@ -213,6 +237,15 @@ class SftConfig:
     checkpoint_every: int = 500
     num_workers: int = 0
     seed: int = 0
+    # STOP-aware A* and DAgger samples (issue 22; not in the paper, whose defaults these are: off).
+    # A replanning state whose remaining expert route is at most this many metres gets a STOP
+    # target: zero motion and a static future (every future frame is I_t, as the loader's padding
+    # past a trajectory's end holds the frame the agent stands on). 0 turns it off; a trajectory's
+    # last frame is a zero-motion target either way.
+    stop_region_m: float = 0.0
+    # The share of Stage-I replanning times drawn uniformly from that goal region; the rest stay
+    # uniform over the whole trajectory (the paper's "selected uniformly"), so 0 changes no draw.
+    stop_fraction: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -391,6 +424,10 @@ class BcConfig:
     # the views are read for what the instruction names rather than beside it
     film: bool = True
     hidden: int = 256  # the MLP over [views; instruction]
+    # candidate first blocks, fitted winner-takes-all; 1 is a plain regression, which averages the
+    # modes of the expert's blocks (a left and a right turn around an obstacle become straight
+    # ahead). On the easy level 3 raised seen SR from 29.7 to 39.3 % (README, the calibration table)
+    modes: int = 3
     lr: float = 1e-3
     weight_decay: float = 1e-4
     warmup_ratio: float = 0.05  # cosine schedule with linear warm-up, as sft's
@@ -555,8 +592,78 @@ def history_token_grid(recipe: Recipe) -> tuple[int, int, int]:
     return tuple(n // p for n, p in zip(latents, m.dit.patch))  # type: ignore[return-value]
 
 
+# The range of every number a run divides by, counts with, steps by or weighs with: the one place a
+# recipe value is checked for sense (a negative learning rate, an empty batch). Keys are dotted
+# paths; a tuple value is checked element by element. Cross-field rules follow in `validate`.
+_AT_LEAST_1 = (
+    "sim.height sim.width eval.seen_episodes eval.unseen_episodes eval.execute_actions eval.max_replans "
+    "expert.smoothing_window data.tasks data.dagger_tasks data.tasks_per_shard data.goal_group "
+    "model.history model.blocks model.frames_per_block model.actions_per_block model.action_dims model.action_width "
+    "model.vae.latent_channels model.vae.temporal_stride model.vae.spatial_stride model.vae.base_channels "
+    "model.vae.channel_mult model.vae.decoder_base_channels model.vae.pretrain_frames model.vae.pretrain_batch "
+    "model.geometry.image_size model.geometry.patch_size model.geometry.width model.geometry.depth "
+    "model.geometry.heads model.geometry.head_width model.geometry.pretrain_frames model.geometry.pretrain_batch "
+    "model.adapter.width model.adapter.lattice model.adapter.heads model.adapter.points "
+    "model.dit.dim model.dit.layers model.dit.heads model.dit.ffn_dim model.dit.freq_dim model.dit.patch "
+    "model.dit.text_dim model.dit.text_len model.dit.image_tokens model.dit.action_hidden "
+    "model.context.width model.context.layers model.context.heads model.context.vocab_size model.context.image_patch "
+    "flow.train_timesteps flow.sample_steps sft.stage1_epochs sft.stage2_epochs sft.batch_size sft.checkpoint_every "
+    "grpo.updates grpo.condition_batch grpo.records grpo.checkpoint_every grpo.decode_batch "
+    "rewards.visual.height rewards.visual.width rewards.visual.scales rewards.visual.ssim_window "
+    "rewards.flow.height rewards.flow.width rewards.flow.grid rewards.flow.calib_train rewards.flow.calib_val"
+).split()
+_POSITIVE = (
+    "sim.camera_height_m sim.wall_height_m sim.map_resolution_m sim.success_distance_m expert.action_spacing_m "
+    "expert.max_turn_deg model.action_scale model.vae.pretrain_lr model.geometry.pretrain_lr model.dit.eps "
+    "flow.shift sft.lr sft.eps sft.grad_clip grpo.lr grpo.adv_eps grpo.clip_visual grpo.clip_action grpo.eps "
+    "grpo.grad_clip rewards.visual.charb_eps rewards.visual.ssim_sigma rewards.stopping.goal_radius_m"
+).split()
+_AT_LEAST_0 = (
+    "sim.agent_dilation_px expert.plan_dilation_px expert.smoothing_passes eval.stop_translation_m "
+    "eval.stop_component_eps model.vae.res_blocks model.vae.kl_weight model.vae.ssim_weight model.vae.pretrain_crop "
+    "model.vae.pretrain_steps model.geometry.registers model.geometry.levels model.geometry.camera_trunk "
+    "model.geometry.depth_grad_weight model.geometry.pose_weight model.geometry.pretrain_steps "
+    "model.adapter.resample_layers model.adapter.refine_blocks model.adapter.fourier_bands flow.cfg_scale "
+    "flow.action_loss_weight sft.weight_decay sft.num_workers grpo.eta_visual grpo.eta_action grpo.lambda_act "
+    "grpo.lambda_stop grpo.chunk_weights grpo.weight_decay rewards.flow.weight rewards.flow.ridge_alpha "
+    "rewards.navigation.collision_dilation_px rewards.navigation.clearance_dilation_px"
+).split()
+_UNIT_OPEN = "sft.betas sft.warmup_ratio grpo.betas".split()  # in [0, 1)
+
+
+def _value(recipe: Recipe, key: str) -> Any:
+    value: Any = recipe
+    for part in key.split("."):
+        value = getattr(value, part)
+    return value
+
+
+def range_problems(recipe: Recipe) -> list[str]:
+    """Every recipe value outside its range, as `key must be ..., got value` (empty: all in range)."""
+    problems = []
+    for keys, ok, rule in ((_AT_LEAST_1, lambda v: v >= 1, "at least 1"), (_POSITIVE, lambda v: v > 0, "positive"),
+                           (_AT_LEAST_0, lambda v: v >= 0, "at least 0"),
+                           (_UNIT_OPEN, lambda v: 0 <= v < 1, "in [0, 1)")):
+        for key in keys:
+            value = _value(recipe, key)
+            if not all(ok(v) and v == v for v in (value if isinstance(value, tuple) else (value,))):  # v == v: not NaN
+                shown = list(value) if isinstance(value, tuple) else value
+                problems.append(f"{key} must be {rule}{' in every element' if isinstance(value, tuple) else ''}, "
+                                f"got {shown!r}")
+    if not 0 < recipe.sim.hfov_deg < 180:
+        problems.append(f"sim.hfov_deg must be in (0, 180), got {recipe.sim.hfov_deg!r}")
+    if any(level >= recipe.model.geometry.depth for level in recipe.model.geometry.levels):
+        problems.append(f"model.geometry.levels must index the {recipe.model.geometry.depth} blocks of "
+                        f"model.geometry.depth, got {list(recipe.model.geometry.levels)}")
+    return problems
+
+
 def validate(recipe: Recipe) -> None:
-    """Cross-field checks a type annotation cannot express."""
+    """Ranges first (`range_problems`), then cross-field checks a type annotation cannot express."""
+    problems = range_problems(recipe)
+    if problems:
+        raise UserError(f"recipe {recipe.name}: {problems[0]}; fix the recipe file"
+                        + (f" ({len(problems) - 1} more value(s) out of range)" if len(problems) > 1 else ""))
     m = recipe.model
     grid = history_token_grid(recipe)
     checks = [
@@ -584,6 +691,13 @@ def validate(recipe: Recipe) -> None:
         (recipe.data.goal_group > 0, "data.goal_group must be positive"),
         (recipe.data.dagger_tasks > 0, "data.dagger_tasks must be positive"),
         (1 <= recipe.data.jpeg_quality <= 100, "data.jpeg_quality must be in [1, 100]"),
+        (0 <= recipe.sft.stop_fraction < 1, "sft.stop_fraction must be in [0, 1)"),
+        (recipe.eval.probe_episodes >= 0 and recipe.eval.probe_far_m >= 0 and recipe.eval.probe_turn_rad >= 0,
+         "eval.probe_episodes, eval.probe_far_m and eval.probe_turn_rad must be at least 0"),
+        # a DAgger chunk knows the expert's route only over its horizon, less up to 4 in-place turns
+        (0 <= recipe.sft.stop_region_m
+         < (m.blocks * m.actions_per_block - 4) * recipe.expert.action_spacing_m,
+         "sft.stop_region_m must be at least 0 and shorter than the expert route one action horizon covers"),
         (all(0 <= t < recipe.flow.sample_steps for s in recipe.grpo.strata for t in s),
          "grpo.strata must index transitions of the flow.sample_steps sampler"),
         (all(len(s) > 0 for s in recipe.grpo.strata), "grpo.strata must not be empty"),
@@ -607,8 +721,8 @@ def _bc_checks(recipe: Recipe) -> list[tuple[bool, str]]:
         (len(bc.channels) > 0 and len(bc.channels) == len(bc.strides), "bc.channels and bc.strides must be "
          "non-empty and of one length"),
         (all(c > 0 for c in bc.channels) and all(s > 0 for s in bc.strides), "bc.channels and bc.strides must be positive"),
-        (bc.feature_width > 0 and bc.embed_width > 0 and bc.hidden > 0,
-         "bc.feature_width, bc.embed_width and bc.hidden must be positive"),
+        (bc.feature_width > 0 and bc.embed_width > 0 and bc.hidden > 0 and bc.modes > 0,
+         "bc.feature_width, bc.embed_width, bc.hidden and bc.modes must be positive"),
         (bc.lr > 0 and bc.weight_decay >= 0 and bc.grad_clip > 0, "bc.lr and bc.grad_clip must be positive, "
          "bc.weight_decay at least 0"),
         (0 <= bc.warmup_ratio < 1, "bc.warmup_ratio must be in [0, 1)"),

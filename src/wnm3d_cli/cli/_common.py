@@ -5,11 +5,22 @@ from __future__ import annotations
 import os
 
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.progress import Progress as _RichProgress
 
 from ..errors import UserError
 
 console = Console(stderr=True)
+
+
+class Progress(_RichProgress):
+    """A progress bar that erases itself when its block fails or is interrupted, so that the one
+    `error: ...` line the command prints is all a user sees (a finished bar stays, as before)."""
+
+    def __exit__(self, exc_type, exc_val, exc_tb) -> None:
+        if exc_type is not None:
+            self.live.transient = True
+        super().__exit__(exc_type, exc_val, exc_tb)
 
 
 def distributed_selection(shard_index: int | None, num_shards: int | None) -> tuple[int, int]:
@@ -45,6 +56,42 @@ def training_processes():
         torch.backends.cudnn.allow_tf32 = True
     _, world = distributed_selection(None, None)
     return Distributed.from_torchrun() if world > 1 else Distributed.single()
+
+
+def writes_output(param: str = "out", flag: str = "--out", ranks: str = "shards"):
+    """A command that writes into the folder its ``param`` flag names holds that folder's lock for
+    its whole run (:func:`~wnm3d_cli.outputs.output_folder`): a second run on it is refused in one
+    line, and a refused or failed request leaves no folder it created behind.
+
+    ``ranks="shards"``: every shard set (``--shard-index`` / ``--num-shards``, or torchrun's ranks)
+    takes a lock of its own, as they share the folder by design. ``ranks="main"``: a training run,
+    whose main process alone writes, so only it takes the lock."""
+    import functools
+
+    from ..outputs import output_folder
+
+    def decorate(command):
+        @functools.wraps(command)
+        def run(*args, **kwargs):
+            if ranks == "main":
+                rank, _ = distributed_selection(None, None)
+                index, count, lock = 0, 1, rank == 0
+            else:
+                index, count = distributed_selection(kwargs.get("shard_index"), kwargs.get("num_shards"))
+                lock = True
+            with output_folder(kwargs[param], flag, index, count, lock=lock):
+                return command(*args, **kwargs)
+
+        return run
+
+    return decorate
+
+
+def at_least(minimum: int, **flags: int | None) -> None:
+    """Refuse a count flag below `minimum` (None: not given), e.g. ``at_least(1, max_steps=...)``."""
+    for name, value in flags.items():
+        if value is not None and value < minimum:
+            raise UserError(f"--{name.replace('_', '-')} must be at least {minimum}, got {value}")
 
 
 def progress() -> Progress:

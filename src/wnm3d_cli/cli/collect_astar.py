@@ -8,9 +8,10 @@ from typing import Optional
 import typer
 
 from ..recipe import load_recipe
-from ._common import console, distributed_selection, progress
+from ._common import console, distributed_selection, progress, writes_output
 
 
+@writes_output()
 def collect_astar(
     out: Path = typer.Option(..., "--out", help="Dataset folder to create or resume."),
     recipe: str = typer.Option("smoke", "--recipe", help="Recipe file or bundled name (smoke, cpu, paper)."),
@@ -26,7 +27,7 @@ def collect_astar(
     r = load_recipe(recipe)
     n = r.data.tasks if tasks is None else tasks
     index, count = distributed_selection(shard_index, num_shards)
-    plan = plan_collection(out, KIND, r, n, ShardSelection(index, count))
+    plan = plan_collection(out, KIND, r, n, ShardSelection(index, count), workers=workers)
     if plan.already_finished:
         console.print(f"{out}: dataset already complete ({n} tasks); nothing to do")
         return

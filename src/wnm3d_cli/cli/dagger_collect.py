@@ -9,9 +9,10 @@ import typer
 
 from ..errors import UserError
 from ..recipe import load_recipe
-from ._common import console, distributed_selection, progress
+from ._common import console, distributed_selection, progress, writes_output
 
 
+@writes_output()
 def dagger_collect(
     out: Path = typer.Option(..., "--out", help="Dataset folder to create or resume."),
     policy: Optional[Path] = typer.Option(None, "--policy", help="Checkpoint of the policy to roll out (Stage I or II)."),
@@ -41,7 +42,12 @@ def dagger_collect(
     selection = ShardSelection(index, count)
     if batch_size < 1:
         raise UserError(f"--batch-size must be at least 1, got {batch_size}")
-    source = resolve_policy(policy, agent, r)  # writes nothing; plan_collection checks --tasks and --out
+    from ..rollout.policy import check_device
+
+    check_device(device)
+    # writes nothing; plan_collection checks --tasks and --out. The records name a checkpoint by its
+    # path relative to the dataset, so a run folder moved whole resumes to the same bytes
+    source = resolve_policy(policy, agent, r).located_in(out)
     extra = {"policy": source.identity(), "seed": seed, "history": r.model.history,
              "goal_radius_m": r.rewards.stopping.goal_radius_m}
     if source.kind == "checkpoint":  # batched matmuls round differently: a resumed run must batch alike
@@ -49,7 +55,7 @@ def dagger_collect(
 
         extra["batch_size"] = batch_size
         device = device or policy_device(index)
-    plan = plan_collection(out, KIND, r, n, selection, extra=extra)
+    plan = plan_collection(out, KIND, r, n, selection, extra=extra, workers=workers)
     if plan.already_finished:
         console.print(f"{out}: dataset already complete ({n} tasks); nothing to do")
         return

@@ -6,7 +6,7 @@ from typing import Optional
 
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
 from ..errors import UserError
@@ -15,11 +15,12 @@ from ..rollout.agents import AGENTS, POLICY_AGENT
 from ..rollout.evaluation import (
     DEFAULT_BATCH, EPISODES_FILE, METRICS_FILE, PLOTS_DIR, evaluate as run_evaluation, plan_evaluation,
 )
-from ._common import distributed_selection
+from ._common import Progress, distributed_selection, writes_output
 
 DEFAULT_PLOTS = 8  # with --policy
 
 
+@writes_output()
 def evaluate(
     agent: Optional[str] = typer.Option(None, "--agent", help=f"Built-in agent to evaluate: {', '.join(AGENTS)}."),
     policy: Optional[str] = typer.Option(
@@ -57,6 +58,9 @@ def evaluate(
     if (agent is None) == (policy is None):
         raise UserError("give exactly one of --agent NAME or --policy CKPT")
     shard_index, num_shards = distributed_selection(shard_index, num_shards)
+    from ..rollout.policy import check_device
+
+    check_device(device)
     spec = None
     if policy is not None:
         from ..rollout.agents import BC_AGENT, inspect_bc, is_bc_checkpoint

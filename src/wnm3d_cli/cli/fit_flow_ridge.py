@@ -8,7 +8,7 @@ from typing import Optional
 
 import typer
 
-from ._common import console, progress, require_one_process
+from ._common import at_least, console, progress, require_one_process
 
 
 def fit_flow_ridge(
@@ -32,7 +32,11 @@ def fit_flow_ridge(
     from ..rewards.flow import ridge_document
     from ..rewards.flow_fit import fit_flow_ridge as fit
 
+    from ..outputs import output_file
+
     require_one_process("fit-flow-ridge")
+    output_file(out, "--out")
+    at_least(1, train=train, val=val)
     if recipe is None:
         info = read_json(data / "meta" / "info.json", "dataset info") if (data / "meta").is_dir() else {}
         recipe = info.get("recipe_name")

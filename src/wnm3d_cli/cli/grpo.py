@@ -8,9 +8,10 @@ from typing import Optional
 import typer
 
 from ..recipe import load_recipe
-from ._common import console, progress, training_processes
+from ._common import console, progress, training_processes, writes_output
 
 
+@writes_output(ranks="main")
 def grpo(
     init: Path = typer.Option(..., "--init", help="Policy checkpoint to start from (Stage II, or Stage I for the ablation)."),
     data: Path = typer.Option(..., "--data", help="Stage-III records: a dagger-collect dataset of that policy."),
@@ -32,6 +33,10 @@ def grpo(
         raise UserError("--flow-ridge and --no-flow-bonus contradict each other")
     if max_updates is not None and max_updates < 1:
         raise UserError(f"--max-updates must be at least 1, got {max_updates}")
+    if flow_ridge is not None:
+        from ..outputs import input_file
+
+        input_file(flow_ridge, "--flow-ridge")
     if variant is None:
         variant = open_checkpoint(init).variant
     r = load_recipe(recipe, variant)

@@ -25,6 +25,10 @@ def inspect(
     from ..data.summary import summarize
     from ..io import atomic_path
 
+    from ..outputs import output_file
+
+    if contact_sheet is not None:
+        output_file(contact_sheet, "--contact-sheet")
     reader = DatasetReader(folder)
     summary = summarize(reader)
     if as_json:

@@ -8,7 +8,7 @@ from pathlib import Path
 import typer
 
 from ..recipe import load_recipe
-from ._common import console, progress, require_one_process
+from ._common import console, progress, require_one_process, writes_output
 
 
 def _run(module: str, data: Path, out: Path, recipe: str) -> None:
@@ -26,6 +26,7 @@ def _run(module: str, data: Path, out: Path, recipe: str) -> None:
     print(json.dumps({"module": module, "out": str(out), "heldout": metrics}, sort_keys=True))
 
 
+@writes_output(ranks="main")
 def pretrain_vae(
     data: Path = typer.Option(..., "--data", help="A* dataset (from collect-astar)."),
     out: Path = typer.Option(..., "--out", help="Checkpoint folder, e.g. ckpt/vae."),
@@ -35,6 +36,7 @@ def pretrain_vae(
     _run("vae", data, out, recipe)
 
 
+@writes_output(ranks="main")
 def pretrain_geo(
     data: Path = typer.Option(..., "--data", help="A* dataset (from collect-astar)."),
     out: Path = typer.Option(..., "--out", help="Checkpoint folder, e.g. ckpt/geometry."),

@@ -20,9 +20,15 @@ def report(
     """Write REPORT.md (Table 1, Table 2, training and Stage-III tables), summary.json and PNG figures."""
     from rich.console import Console
 
+    from ..outputs import output_folder
     from ..report.build import write_report
 
-    result = write_report(run_dir, out, recipe)
+    if not run_dir.is_dir():
+        from ..errors import UserError
+
+        raise UserError(f"run folder not found: {run_dir}")
+    with output_folder(out.parent if out is not None else run_dir / "results", "--out"):  # one report at a time
+        result = write_report(run_dir, out, recipe)
     console = Console()
     for path in result.figures:
         console.print(f"wrote {path}")

@@ -8,9 +8,10 @@ from typing import List, Optional
 import typer
 
 from ..recipe import load_recipe
-from ._common import console, progress, training_processes
+from ._common import at_least, console, progress, training_processes, writes_output
 
 
+@writes_output(ranks="main")
 def sft(
     data: List[Path] = typer.Option(..., "--data", help="Dataset folder(s): A* demonstrations and/or DAgger chunks."),
     out: Path = typer.Option(..., "--out", help="Run folder (checkpoints step-*/ and final/)."),
@@ -28,8 +29,7 @@ def sft(
 
     if init is not None and not init.exists():
         raise UserError(f"--init checkpoint not found: {init}")
-    if epochs is not None and epochs < 1:
-        raise UserError(f"--epochs must be at least 1, got {epochs}")
+    at_least(1, epochs=epochs, max_steps=max_steps)
     r = load_recipe(recipe, variant)
     dist = training_processes()
     trainer = SftTrainer(r, SftSettings(data=list(data), out=out, init=init, vae=vae, geometry=geometry,

@@ -41,11 +41,48 @@ class CollectPlan:
     already_finished: bool
 
 
+# The least one task's shards take on disk: a short route's frames at a quarter of a byte per pixel
+# (JPEG and millimetre depth together take 4-6 times that at 64x128). A request beyond the free space
+# is refused before anything is planned: its shard list alone would not fit in memory.
+MIN_FRAMES_PER_TASK = 8
+MIN_BYTES_PER_PIXEL = 0.25
+
+
+def _size(n: float) -> str:
+    for unit in ("B", "kB", "MB", "GB", "TB", "PB"):
+        if n < 1000 or unit == "PB":
+            return f"{n:.1f} {unit}" if unit != "B" else f"{int(n)} B"
+        n /= 1000
+    return f"{n:.1f} PB"
+
+
+def check_disk_room(folder: Path, recipe: Recipe, tasks: int) -> None:
+    """Refuse a task count whose least size exceeds the free disk space (what is already collected counts as room)."""
+    import shutil
+
+    need = tasks * MIN_FRAMES_PER_TASK * recipe.sim.height * recipe.sim.width * MIN_BYTES_PER_PIXEL
+    where = next((p for p in (folder, *folder.absolute().parents) if p.exists()), Path("/"))
+    free = shutil.disk_usage(where).free
+    if folder.is_dir():
+        free += sum(p.stat().st_size for p in folder.glob("*/shard-*.parquet"))
+    if need > free:
+        raise UserError(f"--tasks {tasks} needs at least {_size(need)} of disk, and {where} has {_size(free)} free; "
+                        f"ask for fewer tasks or free some space")
+
+
 def plan_collection(
-    folder: Path, kind: str, recipe: Recipe, tasks: int, selection: ShardSelection, extra: dict | None = None
+    folder: Path, kind: str, recipe: Recipe, tasks: int, selection: ShardSelection, extra: dict | None = None,
+    workers: int = 1,
 ) -> CollectPlan:
+    """Check the request (task count, disk room, workers) and the folder, then write the manifest:
+    nothing is written before every check has passed."""
     if tasks <= 0:
         raise UserError(f"--tasks must be a positive number of tasks, got {tasks}")
+    if workers < 1:
+        raise UserError(f"--workers must be at least 1, got {workers}")
+    if folder.exists() and not folder.is_dir():
+        raise UserError(f"--out {folder} is a file, not a folder; give a folder path")
+    check_disk_room(folder, recipe, tasks)
     manifest = manifest_for(
         kind,
         recipe,
@@ -59,7 +96,7 @@ def plan_collection(
     prepare_output(folder, manifest)
     finished = (folder / "meta" / "info.json").exists()
     if not finished:
-        clean(folder)
+        clean(folder, selection)  # only this shard set's leftovers: another set may be writing beside it
     jobs = [] if finished else pending_jobs(folder, manifest["shards"], selection)
     return CollectPlan(folder, manifest, jobs, finished)
 

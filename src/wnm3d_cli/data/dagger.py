@@ -19,8 +19,9 @@ manifest pins it, and the device (CPU, or a GPU model) must stay the same across
 from __future__ import annotations
 
 import hashlib
+import os
 from collections import OrderedDict
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -65,11 +66,20 @@ class PolicySource:
     step: int | None = None  # the checkpoint's training step
     config_sha256: str | None = None  # the checkpoint's config.json digest
     spec: Any = field(default=None, compare=False, repr=False)  # rollout.policy.PolicySpec
+    # how the records name the checkpoint: its path relative to the dataset folder (`located_in`),
+    # so a run folder moved or copied whole resumes to the same bytes
+    label: str | None = None
+
+    def located_in(self, folder: str | Path) -> "PolicySource":
+        """This source as the dataset at `folder` records it (a checkpoint by its relative path)."""
+        if self.kind != "checkpoint":
+            return self
+        return replace(self, label=os.path.relpath(Path(self.name).absolute(), Path(folder).absolute()))
 
     def identity(self) -> dict[str, Any]:
         """What names the policy in the manifest (a resumed run must be the same) and meta/info.json."""
-        return {"kind": self.kind, "name": self.name, "recipe_hash": self.recipe_hash, "step": self.step,
-                "config_sha256": self.config_sha256}
+        return {"kind": self.kind, "name": self.label or self.name, "recipe_hash": self.recipe_hash,
+                "step": self.step, "config_sha256": self.config_sha256}
 
 
 def resolve_policy(checkpoint: str | Path | None, agent: str | None, recipe: Recipe) -> PolicySource:
@@ -234,7 +244,7 @@ class TaskCollector:
             "map_hash": scene.map_hash,
             "instruction": task.instruction,
             "expert_route": _pairs(self.route),
-            "policy": source.name,
+            "policy": source.label or source.name,
             "policy_recipe_hash": source.recipe_hash,
             "policy_step": source.step,
         }
@@ -475,12 +485,29 @@ class ChunkRows:
         return {name: table.column(name)[r].as_py() for name in table.schema.names}
 
 
+def chunk_in_goal_region(expert_actions, radius_m: float) -> bool:
+    """Whether a chunk's state is within `radius_m` of remaining expert route (`sft.stop_region_m`).
+
+    The row stores the expert's corrective actions over the horizon, padded with zero motion past
+    the goal, so their XY path is the remaining route whenever the route ends within the horizon;
+    the recipe keeps the region shorter than a horizon's route, which decides the other case.
+    """
+    if radius_m <= 0:
+        return False
+    a = np.asarray(expert_actions, dtype=np.float64).reshape(-1, 3)
+    return float(np.hypot(a[:, 0], a[:, 1]).sum()) <= radius_m
+
+
 class ChunkSamples:
     """One Stage-II sample per chunk row, shaped exactly like `TrajectorySamples.sample_at`.
 
     history: K rollout frames evenly over [I_0, I_t] (`history_indices`); current: I_t; future:
     the 32 simulator frames along the expert's correction; actions: the expert's 32 local actions
     normalised with `spec.normalizer`. Nothing is random, so `set_epoch` only records the epoch.
+    A state in the goal region (`spec.stop_region_m` of remaining expert route, see
+    :func:`chunk_in_goal_region`) gets the STOP target of the A* samples instead: zero motion and
+    every future frame I_t. Without it Stage II, which trains on these rows alone, would teach a
+    policy that reached the goal region by itself to keep walking toward the goal.
     A map-style torch dataset by protocol (`__len__`, `__getitem__`; what `ConcatDataset` and
     `DataLoader` use) rather than by base class, so that importing this module stays torch-free.
     """
@@ -504,6 +531,26 @@ class ChunkSamples:
     def __getitem__(self, i: int) -> dict:
         return self.sample_at(i)
 
+    def target_actions(self, expert_actions) -> tuple[np.ndarray, bool]:
+        """(the row's training actions (horizon, 3), whether they are the goal region's STOP target)."""
+        actions = np.asarray(expert_actions, dtype=np.float64)
+        if chunk_in_goal_region(actions, self.spec.stop_region_m):
+            return np.zeros((self.spec.horizon, 3)), True
+        return actions[: self.spec.horizon], False
+
+    def stop_flags(self, epochs: int, cfg) -> np.ndarray:
+        """Bool [epochs * len]: whether each row's target stops the harness (every epoch sees every row)."""
+        from .loader import first_block_stops
+
+        flags = []
+        for shard in self.reader.shards:
+            if not shard.get("chunks"):
+                continue
+            table = read_parquet(self.reader.folder / "chunks" / shard_name(shard["index"]), columns=["expert_actions"])
+            for actions in table.column("expert_actions").to_pylist():
+                flags.append(first_block_stops(self.target_actions(actions)[0], cfg))
+        return np.tile(np.asarray(flags, dtype=bool), epochs)
+
     def sample_at(self, i: int) -> dict:
         import torch
 
@@ -514,8 +561,11 @@ class ChunkSamples:
         k, horizon = self.spec.history, self.spec.horizon
         wanted = np.concatenate([history_indices(t, k), [t]])
         frames = self.reader.rgb(episode, wanted)
-        future = np.stack([decode_rgb(b) for b in row["future_images"][:horizon]])
-        actions = np.asarray(row["expert_actions"], dtype=np.float64)[:horizon]
+        actions, stop = self.target_actions(row["expert_actions"])
+        if stop:  # a static future: the agent stays where I_t was seen
+            future = np.repeat(frames[k][None], horizon, axis=0)
+        else:
+            future = np.stack([decode_rgb(b) for b in row["future_images"][:horizon]])
         return {
             "history": torch.from_numpy(np.ascontiguousarray(frames[:k])),
             "current": torch.from_numpy(np.ascontiguousarray(frames[k])),

@@ -24,6 +24,7 @@ import pyarrow.parquet as pq
 from .. import __version__
 from ..errors import UserError
 from ..io import atomic_write_json
+from ..outputs import is_lock_file
 from ..recipe import Recipe, first_difference
 from ..sim.levels import get_level
 from ..sim.scene import TRAINING_TASKS_VERSION
@@ -110,7 +111,9 @@ def prepare_output(folder: Path, manifest: dict[str, Any]) -> None:
     if meta.exists():
         check_manifest(read_json(meta, "dataset manifest"), manifest, folder)
         return
-    if folder.exists() and any(folder.iterdir()):
+    if folder.exists() and not folder.is_dir():
+        raise UserError(f"--out {folder} is a file, not a folder; give a folder path")
+    if folder.exists() and any(not is_lock_file(p.name) for p in folder.iterdir()):
         raise UserError(f"{folder} is not empty and holds no wnm3d dataset; use another --out")
     write_manifest(folder, manifest)
 
@@ -137,6 +140,9 @@ def read_parquet(path: Path, columns: list[str] | None = None) -> pa.Table:
 
 
 def check_schema(table: pa.Table, expected: pa.Schema, path: Path) -> None:
+    """A shard's schema against the format's: its version, every expected column, and each column's
+    Arrow type (a `pose` retyped to list<float32> would otherwise train another model, or fail a
+    concatenation with shards of the right type)."""
     version = (table.schema.metadata or {}).get(b"wnm3d_schema_version")
     if version != str(SCHEMA_VERSION).encode():
         found = version.decode() if version else "none"
@@ -144,6 +150,53 @@ def check_schema(table: pa.Table, expected: pa.Schema, path: Path) -> None:
     missing = [f.name for f in expected if f.name not in table.schema.names]
     if missing:
         raise UserError(f"shard {path} lacks columns {missing}")
+    for field in expected:
+        found = table.schema.field(field.name).type
+        if not same_type(found, field.type):
+            raise UserError(f"shard {path} column '{field.name}' is {found}, the format has {field.type}; "
+                            f"the shard was rewritten by another tool: collect it again")
+
+
+def same_type(a: pa.DataType, b: pa.DataType) -> bool:
+    """Arrow type equality that ignores child field names and nullability (what Parquet round trips
+    and other writers may change), but not value types, list sizes or struct layouts."""
+    for kind in (pa.types.is_fixed_size_list, pa.types.is_large_list, pa.types.is_list):
+        if kind(a) or kind(b):
+            if not (kind(a) and kind(b)):
+                return False
+            if pa.types.is_fixed_size_list(a) and a.list_size != b.list_size:
+                return False
+            return same_type(a.value_type, b.value_type)
+    if pa.types.is_struct(a) or pa.types.is_struct(b):
+        return (pa.types.is_struct(a) and pa.types.is_struct(b) and a.num_fields == b.num_fields
+                and all(x.name == y.name and same_type(x.type, y.type) for x, y in zip(a, b)))
+    return a == b
+
+
+def table_schema(kind: str, table: str) -> pa.Schema:
+    """The schema a dataset of `kind` stores in `table` (episodes, frames or chunks)."""
+    from . import schema
+
+    if table == "chunks":
+        return schema.CHUNKS
+    if table == "frames":
+        return schema.FRAMES
+    return schema.DAGGER_EPISODES if kind == "dagger" else schema.EPISODES
+
+
+def dataset_fingerprint(folder: Path) -> str:
+    """A finished dataset's content identity: the digest of its meta/info.json and meta/stats.json,
+    which name the recipe, counts, every shard's size and the statistics. It holds no path, so a
+    moved or copied dataset keeps it; a dataset collected again identically gets it again."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    for name in ("info.json", "stats.json"):
+        try:
+            digest.update((folder / "meta" / name).read_bytes())
+        except OSError:
+            raise UserError(f"{folder} is not a finished dataset: meta/{name} is unreadable") from None
+    return digest.hexdigest()[:16]
 
 
 def with_schema_metadata(schema: pa.Schema, kind: str) -> pa.Schema:

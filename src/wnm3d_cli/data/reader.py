@@ -15,7 +15,10 @@ from ..recipe import Recipe
 from ..sim.geometry import local_increments
 from . import schema
 from ..recipe import first_difference
-from .format import SCHEMA_VERSION, check_schema, data_recipe_hash, data_recipe_view, read_json, read_parquet, shard_name
+from .format import (
+    SCHEMA_VERSION, check_schema, data_recipe_hash, data_recipe_view, dataset_fingerprint, read_json, read_parquet,
+    shard_name, table_schema,
+)
 from .images import decode_depth, decode_rgb
 from .normalize import ActionNormalizer, action_statistics
 
@@ -46,7 +49,8 @@ class DatasetReader:
         self._verify_footers()
 
     def _verify_footers(self) -> None:
-        """Cheap integrity check of every shard (Parquet footers and row counts), before any work."""
+        """Cheap integrity check of every shard before any work: Parquet footers, row counts, and
+        each table's schema by column name and type (a retyped column is refused, not read)."""
         for shard in self.shards:
             for table, key in (("episodes", "episodes"), ("frames", "frames"), ("chunks", "chunks")):
                 path = self.folder / table / shard_name(shard["index"])
@@ -54,9 +58,7 @@ class DatasetReader:
                     continue
                 try:
                     rows = pq.read_metadata(path).num_rows
-                    expected = {"episodes": schema.EPISODES, "frames": schema.FRAMES}.get(table)
-                    if expected is not None:
-                        check_schema(pq.read_schema(path).empty_table(), expected, path)
+                    check_schema(pq.read_schema(path).empty_table(), table_schema(self.kind, table), path)
                 except FileNotFoundError:
                     raise UserError(f"missing shard {path}") from None
                 except (pa.ArrowInvalid, OSError) as exc:
@@ -65,12 +67,17 @@ class DatasetReader:
                     raise UserError(f"shard {path} holds {rows} rows, meta/info.json says {shard[key]}")
 
     @functools.cached_property
+    def fingerprint(self) -> str:
+        """The dataset's content identity (:func:`~wnm3d_cli.data.format.dataset_fingerprint`)."""
+        return dataset_fingerprint(self.folder)
+
+    @functools.cached_property
     def episodes(self) -> pa.Table:
         tables = []
         for shard in self.shards:
             path = self.folder / "episodes" / shard_name(shard["index"])
             table = read_parquet(path)
-            check_schema(table, schema.EPISODES, path)
+            check_schema(table, table_schema(self.kind, "episodes"), path)
             tables.append(table)
         return pa.concat_tables(tables) if tables else schema.episodes_schema(self.kind).empty_table()
 

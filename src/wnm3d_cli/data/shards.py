@@ -8,8 +8,12 @@ moment and rerun gives the same bytes as an uninterrupted one, whatever `--worke
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import os
+import re
+import shutil
+import signal
 import sys
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, as_completed
 from dataclasses import dataclass
@@ -19,7 +23,7 @@ from typing import Callable, Iterable
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from ..io import atomic_path, remove_stale_temporaries
+from ..io import TMP_MARK, atomic_path
 from .format import TABLES, shard_name
 
 COMMIT_TABLE = "episodes"
@@ -85,16 +89,29 @@ def write_shard(folder: Path, index: int, tables: dict[str, pa.Table]) -> None:
         write_table(folder / name / shard_name(index), tables[name], ROW_GROUP_ROWS.get(name))
 
 
-def clean(folder: Path) -> None:
-    """Remove what a killed run left: temporaries, and tables of shards that never committed."""
+_SHARD_FILE = re.compile(r"^(?:\.tmp-)?shard-(\d+)\.parquet")
+
+
+def clean(folder: Path, mine: Callable[[int], bool] | None = None) -> None:
+    """Remove what a killed run left: temporaries, and tables of shards that never committed.
+
+    With `mine` (a shard selection), only the leftovers of those shards: the other shard sets'
+    processes may be writing theirs into the same folder at this moment."""
     for name in TABLES:
         sub = folder / name
-        remove_stale_temporaries(sub)
-        if name == COMMIT_TABLE or not sub.is_dir():
+        if not sub.is_dir():
             continue
-        for path in sub.glob("shard-*.parquet"):
-            if not (folder / COMMIT_TABLE / path.name).exists():
-                path.unlink()
+        for entry in sub.iterdir():
+            match = _SHARD_FILE.match(entry.name)
+            if mine is not None and (match is None or not mine(int(match.group(1)))):
+                continue
+            if entry.name.startswith(TMP_MARK):
+                if entry.is_dir():
+                    shutil.rmtree(entry, ignore_errors=True)
+                else:
+                    entry.unlink(missing_ok=True)
+            elif name != COMMIT_TABLE and match and not (folder / COMMIT_TABLE / entry.name).exists():
+                entry.unlink()
 
 
 def pending_jobs(folder: Path, ranges: list[tuple[int, int]], mine: Callable[[int], bool]) -> list[ShardJob]:
@@ -141,6 +158,7 @@ def _single_threaded_worker() -> None:
     Runs first in a freshly spawned worker, before torch is imported, so the OpenMP setting holds.
     """
     os.environ["OMP_NUM_THREADS"] = "1"
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it stops the pool
     import cv2
     import numba
 
@@ -175,11 +193,48 @@ def run_jobs(
         _run_in_process(produce, folder, jobs, on_done)
         return
     ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx,
-                             initializer=_single_threaded_worker) as pool:
-        futures = [pool.submit(_run_job, produce, folder, job) for job in jobs]
+    pool = ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx, initializer=_single_threaded_worker)
+    futures = []
+    try:
+        with _sigint_ignored():  # the workers start (on submit) ignoring SIGINT, which a terminal sends them too
+            futures = [pool.submit(_run_job, produce, folder, job) for job in jobs]
         for future in as_completed(futures):
             on_done(future.result())
+    except BaseException:  # Ctrl-C, SIGTERM or a failed shard: stop now, not after the queued shards
+        _stop_pool(pool, futures)
+        raise
+    pool.shutdown(wait=True)
+
+
+@contextlib.contextmanager
+def _sigint_ignored():
+    """SIGINT ignored for the block, in the main thread only (spawned children inherit SIG_IGN)."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def _stop_pool(pool: ProcessPoolExecutor, futures: list) -> None:
+    """Cancel what has not started and terminate the workers (a shard in flight is left as a
+    temporary, which the next run removes and redoes): the pool is gone within a second."""
+    for future in futures:
+        future.cancel()
+    processes = list((pool._processes or {}).values())  # noqa: SLF001 (no public terminate before 3.14)
+    for process in processes:
+        if process.is_alive():
+            process.terminate()
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        process.join(timeout=1.0)
+        if process.is_alive():
+            process.kill()
 
 
 def all_complete(folder: Path, ranges: list[tuple[int, int]]) -> bool:

@@ -10,8 +10,11 @@ Views are area-downsampled (block means) from the stored or rendered frames to `
 bc.width``, in training and at evaluation alike, by :func:`area_downsample`. Each view goes
 through one small CNN (shared weights); the instruction is a bag of words: the mean of token
 embeddings over the world model's own :class:`~wnm3d_cli.models.context.Tokenizer` ids, padding
-masked. Their concatenation feeds an MLP with two heads: ``actions_per_block x action_dims``
-normalised actions and one stop logit. There is no batch norm and no dropout, so a row's output
+masked. Their concatenation feeds an MLP with its heads: ``bc.modes`` candidate first blocks of
+``actions_per_block x action_dims`` normalised actions, a logit per candidate, and one stop logit.
+With one mode it is a plain regression; with several, each candidate is fitted only where it is the
+closest to the expert's block (winner-takes-all, as in multiple-trajectory prediction), so a state
+that affords a left and a right turn gets a left and a right candidate instead of their average. There is no batch norm and no dropout, so a row's output
 depends on that row alone and training resumes to the bit.
 """
 
@@ -63,7 +66,8 @@ def _conv(c_in: int, c_out: int, stride: int) -> nn.Conv2d:
 
 
 class BcNet(nn.Module):
-    """History views [B, K, h, w, 3] uint8 + instruction ids -> (actions [B, N_a, dims], stop logit [B])."""
+    """History views [B, K, h, w, 3] uint8 + instruction ids ->
+    (candidate blocks [B, modes, N_a, dims], mode logits [B, modes], stop logit [B])."""
 
     def __init__(self, recipe: Recipe):
         super().__init__()
@@ -93,7 +97,9 @@ class BcNet(nn.Module):
             nn.Linear(bc.views * bc.feature_width + bc.embed_width, bc.hidden), nn.ReLU(),
             nn.Linear(bc.hidden, bc.hidden), nn.ReLU(),
         )
-        self.action_head = nn.Linear(bc.hidden, m.actions_per_block * m.action_dims)
+        self.modes = bc.modes
+        self.action_head = nn.Linear(bc.hidden, bc.modes * m.actions_per_block * m.action_dims)
+        self.mode_head = nn.Linear(bc.hidden, bc.modes) if bc.modes > 1 else None
         self.stop_head = nn.Linear(bc.hidden, 1)
 
     def _cnn(self, x: Tensor, film: Tensor | None) -> Tensor:
@@ -109,7 +115,7 @@ class BcNet(nn.Module):
             x = torch.relu(x)
         return x
 
-    def forward(self, views: Tensor, ids: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
+    def forward(self, views: Tensor, ids: Tensor, mask: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         b, k, h, w, _ = views.shape
         if k != self.views or (h, w) != self.frame_hw:
             raise ValueError(f"expected {self.views} views of {self.frame_hw}, got {k} of {(h, w)}")
@@ -119,8 +125,14 @@ class BcNet(nn.Module):
         film = self.film(words).repeat_interleave(k, dim=0) if self.film is not None else None
         features = torch.relu(self.view_proj(self._cnn(x, film).flatten(1))).reshape(b, -1)
         hidden = self.mlp(torch.cat([features, words], dim=1))
-        actions = self.action_head(hidden).reshape(b, self.actions_per_block, self.action_dims)
-        return actions, self.stop_head(hidden).squeeze(-1)
+        actions = self.action_head(hidden).reshape(b, self.modes, self.actions_per_block, self.action_dims)
+        logits = self.mode_head(hidden) if self.mode_head is not None else hidden.new_zeros(b, 1)
+        return actions, logits, self.stop_head(hidden).squeeze(-1)
+
+
+def most_likely_block(actions: Tensor, logits: Tensor) -> Tensor:
+    """The candidate block [B, N_a, dims] of the highest logit (the first on ties): what the agent executes."""
+    return actions[torch.arange(len(actions), device=actions.device), logits.argmax(dim=1)]
 
 
 def build_bc_model(recipe: Recipe, seed: int | None = None) -> BcNet:

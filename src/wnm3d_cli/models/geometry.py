@@ -13,6 +13,12 @@ learned absolute position embedding. Views are otherwise exchangeable: the only 
 that view 0 takes the "first" camera/register tokens and views 1..K-1 share the "other" ones
 (VGGT's reference-frame convention), so permuting views 1..K-1 permutes their outputs.
 
+Per-view mode (``model.geometry.cross_view = false``, the embedded recipes): the global blocks keep
+their weights but attend within each view, so a view's features are a function of its own frame
+and of its role (view 0 or not). That is what lets ``wnm3d encode-frames`` cache them per frame;
+views meet only in the camera head (pretraining) and, downstream, in the trainable adapter.
+VGGT-Omega (``paper``) keeps the cross-view attention and so is not cached per frame.
+
 Pretraining heads (the encoder is frozen afterwards):
 - depth: a DPT head over the four selected levels predicting log-depth per pixel (depth = exp).
 - camera: a small transformer trunk over the K camera tokens of the last block, predicting the
@@ -221,6 +227,11 @@ def _first_and_others(token: torch.Tensor, b: int, k: int) -> torch.Tensor:
     return torch.cat([first, others], dim=1).reshape(b * k, *token.shape[2:])
 
 
+def _others(token: torch.Tensor, b: int, k: int) -> torch.Tensor:
+    """[1, 2, n, C] -> [B*K, n, C]: index 1 (the non-reference views' token) for every view."""
+    return token[:, 1:].expand(b, k, *token.shape[2:]).reshape(b * k, *token.shape[2:])
+
+
 class Aggregator(nn.Module):
     """Alternating frame/global attention over [camera | registers | patches] tokens of K views."""
 
@@ -229,6 +240,7 @@ class Aggregator(nn.Module):
         self.patch_size = cfg.patch_size
         self.registers = cfg.registers
         self.patch_start_idx = 1 + cfg.registers
+        self.cross_view = cfg.cross_view
         self.patch_embed = PatchEmbed(cfg.patch_size, cfg.width)
         self.frame_blocks = nn.ModuleList(Block(cfg.width, cfg.heads) for _ in range(cfg.depth))
         self.global_blocks = nn.ModuleList(Block(cfg.width, cfg.heads) for _ in range(cfg.depth))
@@ -243,19 +255,21 @@ class Aggregator(nn.Module):
         special = torch.zeros(self.patch_start_idx, 2, dtype=patch.dtype, device=device)
         return torch.cat([special, patch], dim=0)
 
-    def forward(self, frames: torch.Tensor, keep: set[int]) -> dict[int, torch.Tensor]:
-        """frames [B, K, 3, S, S] in [-1, 1] -> {pair index: [B, K, P, 2C]} for the pairs in `keep`."""
+    def forward(self, frames: torch.Tensor, keep: set[int], reference: bool = True) -> dict[int, torch.Tensor]:
+        """frames [B, K, 3, S, S] in [-1, 1] -> {pair index: [B, K, P, 2C]} for the pairs in `keep`.
+
+        ``reference=False`` gives every view the "other" camera/register tokens (no view 0): with
+        ``cross_view`` off, a non-reference view encoded alone this way is what it is inside a set.
+        """
         b, k, _, h, w = frames.shape
         # constants, not buffers: a model built on the meta device then loads every tensor it has
         mean, std = (frames.new_tensor(c).view(1, 1, 3, 1, 1) for c in (_RESNET_MEAN, _RESNET_STD))
         x = ((frames + 1.0) * 0.5 - mean) / std
         patches = self.patch_embed(x.reshape(b * k, 3, h, w))
         hs, ws = h // self.patch_size, w // self.patch_size
-        tokens = torch.cat([
-            _first_and_others(self.camera_token, b, k),
-            _first_and_others(self.register_token, b, k),
-            patches,
-        ], dim=1)
+        special = ((_first_and_others(self.camera_token, b, k), _first_and_others(self.register_token, b, k))
+                   if reference else (_others(self.camera_token, b, k), _others(self.register_token, b, k)))
+        tokens = torch.cat([*special, patches], dim=1)
         n, p, c = tokens.shape
         head_dim = c // self.frame_blocks[0].attn.heads if len(self.frame_blocks) else c
         phases_frame = rope_phases(self.positions(hs, ws, frames.device), head_dim)
@@ -264,7 +278,10 @@ class Aggregator(nn.Module):
         for i, (frame_block, global_block) in enumerate(zip(self.frame_blocks, self.global_blocks)):
             tokens = frame_block(tokens.reshape(n, p, c), phases_frame)
             frame_out = tokens.view(b, k, p, c)
-            tokens = global_block(tokens.reshape(b, k * p, c), phases_global)
+            if self.cross_view:
+                tokens = global_block(tokens.reshape(b, k * p, c), phases_global)
+            else:  # per view: a view's tokens never meet another view's
+                tokens = global_block(tokens, phases_frame)
             if i in keep:
                 out[i] = torch.cat([frame_out, tokens.view(b, k, p, c)], dim=-1)
         return out
@@ -409,6 +426,24 @@ class GeometryEncoder(nn.Module):
         """(H_s, W_s) of the patch grid."""
         g = self.cfg.image_size // self.cfg.patch_size
         return g, g
+
+    def view_levels(self, views: torch.Tensor, reference: bool) -> torch.Tensor:
+        """Per-view features of views encoded each on its own: [N, 3, S, S] -> [N, L, H_s, W_s, 2C].
+
+        Only with ``cross_view`` off, where a view's features depend on its own pixels and on
+        whether it is the reference view 0 alone, which keeps every view's numbers
+        independent of how many are encoded together (each is a batch row of its own), so a
+        per-frame cache (``wnm3d encode-frames``) and this path agree.
+        """
+        if self.cfg.cross_view:
+            raise UserError("per-view geometry features need model.geometry.cross_view = false")
+        hs, ws = self.grid
+        n = views.shape[0]
+        if n == 0:
+            return views.new_zeros(0, len(self.levels_idx), hs, ws, self.level_dim)
+        start = self.aggregator.patch_start_idx
+        tokens = self.aggregator(views[:, None], set(self.levels_idx), reference=reference)
+        return torch.stack([tokens[i][:, 0, start:].reshape(n, hs, ws, self.level_dim) for i in self.levels_idx], dim=1)
 
     def forward(self, frames: torch.Tensor, heads: bool = True) -> GeometryOutput:
         s = self.cfg.image_size

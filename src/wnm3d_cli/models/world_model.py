@@ -40,6 +40,7 @@ from .adapter import SceneToTokenAdapter
 from .context import Context, ContextEncoder
 from .dit import WAN_MODULES, DitCache, SequenceLayout, WorldActionDiT, dit_breakdown, param_count
 from .geometry import GeometryEncoder, prepare_geometry_input
+from .frame_features import history_view_features, round_features, windowed_clip_latents
 from .prefix2d import RgbHistoryPrefix
 from .vae import CausalVideoVAE
 
@@ -164,6 +165,8 @@ class WorldActionModel(nn.Module):
     def encode_video(self, frames: Tensor) -> Tensor:
         """[B, 3, 1 + B*N_v, H, W] (I_t then the future) -> latents [B, C, 1 + L_b*B, h, w] (frozen VAE)."""
         self._check_frames(frames, "video", self.video_frames)
+        if self.recipe.model.vae.clip_latents == "windowed":  # per-frame cacheable (frame_features)
+            return windowed_clip_latents(self.vae, frames)
         return torch.cat(_per_chunk(self.vae.encode, frames))
 
     @torch.no_grad()
@@ -187,12 +190,15 @@ class WorldActionModel(nn.Module):
         """
         self._check_frames(history, "history", self.recipe.model.history)
         if self.variant == "3d":
-            size = self.recipe.model.geometry.image_size
+            g = self.recipe.model.geometry
+            if not g.cross_view:  # per view, as a per-frame cache holds them (frame_features)
+                return history_view_features(self.geometry_encoder, history, g.feature_dtype)
 
             def geometry(part: Tensor) -> list[Tensor]:
-                return self.geometry_encoder(prepare_geometry_input(part.transpose(1, 2), size), heads=False).levels
+                return self.geometry_encoder(prepare_geometry_input(part.transpose(1, 2), g.image_size),
+                                             heads=False).levels
 
-            return [torch.cat(level) for level in zip(*_per_chunk(geometry, history))]
+            return [round_features(torch.cat(level), g.feature_dtype) for level in zip(*_per_chunk(geometry, history))]
         return torch.cat(_per_chunk(self.vae.encode, history))
 
     def prefix_from_features(self, features) -> Tensor:

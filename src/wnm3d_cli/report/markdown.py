@@ -9,7 +9,7 @@ from __future__ import annotations
 from typing import Any, Sequence
 
 from . import paper
-from .summary import BASELINES, CONFIGS, FULL, GRPO_STREAMS, METRICS, RIDGE_RECORDS, SPLITS, VARIANTS
+from .summary import BASELINES, CONFIGS, FULL, GRPO_STREAMS, METRICS, RATES_WITH_INTERVALS, RIDGE_RECORDS, SPLITS, VARIANTS
 
 VARIANT_LABEL = {"3d": "WNM-3D", "2d": "WNM-2D"}
 BASELINE_LABEL = {"random": "Random agent", "forward": "Forward agent", "oracle": "Oracle (A* expert)",
@@ -27,6 +27,22 @@ def fmt_metric(metrics: dict[str, Any] | None, key: str) -> str:
     if value is None:
         return "n/a"
     return f"{value:.2f}" if key in ("TL", "NE") else f"{100 * value:.1f}"
+
+
+def fmt_cell(metrics: dict[str, Any] | None, key: str) -> str:
+    """A table cell of ours: :func:`fmt_metric`, with the 95 % Wilson interval after an OS or SR."""
+    text = fmt_metric(metrics, key)
+    interval = metrics.get(f"{key}_ci95") if metrics is not None and key in RATES_WITH_INTERVALS else None
+    if not interval or metrics.get(key) is None:
+        return text
+    return f"{text} ({100 * interval[0]:.1f}–{100 * interval[1]:.1f})"
+
+
+def fmt_rate(value: float | None, count: int | None = None) -> str:
+    """A probe or label share in percent, with the number of states it is a share of."""
+    if value is None:
+        return MISSING if count is None else "n/a (0)"
+    return f"{100 * value:.1f}" + ("" if count is None else f" ({count})")
 
 
 def fmt_paper(row: dict[str, float], key: str) -> str:
@@ -51,7 +67,7 @@ def _table(header: Sequence[str], rows: Sequence[Sequence[str]], align: Sequence
 def _metric_cells(by_split: dict[str, Any], paper: bool = False) -> list[str]:
     if paper:
         return [fmt_paper(by_split[s], k) for s in SPLITS for k in METRICS]
-    return [fmt_metric(by_split[s], k) for s in SPLITS for k in METRICS]
+    return [fmt_cell(by_split[s], k) for s in SPLITS for k in METRICS]
 
 
 def _metric_header() -> list[str]:
@@ -84,16 +100,39 @@ def training_table(summary: dict[str, Any]) -> list[str]:
     for v in VARIANTS:
         for c in CONFIGS:
             t = summary["training"][v][c.name]
+            labels = t.get("stop_labels")
+            stop = MISSING if labels is None else fmt_rate(labels["share"], labels["samples"])
             if not t["logged_steps"]:
-                rows.append([VARIANT_LABEL[v], f"`{c.name}`", c.kind, MISSING, MISSING, MISSING, MISSING, MISSING])
+                rows.append([VARIANT_LABEL[v], f"`{c.name}`", c.kind, MISSING, MISSING, MISSING, MISSING, MISSING, stop])
                 continue
             steps = f"{t['logged_steps']}" + ("" if t["finished"] else " (unfinished)")
             second = "action_loss" if c.kind == "sft" else "loss_nav"
             rows.append([VARIANT_LABEL[v], f"`{c.name}`", c.kind, steps, fmt_number(t["first"].get("loss")),
                          fmt_number(t["final"].get("loss")), fmt_number(t["final"].get(second)),
-                         fmt_number(t["final"].get("grad_norm"))])
+                         fmt_number(t["final"].get("grad_norm")), stop])
     return _table(["Model", "Configuration", "Trainer", "Steps", "First loss", "Final loss",
-                   "Final action / nav loss", "Final grad norm"], rows, ["l", "l", "l", "r", "r", "r", "r", "r"])
+                   "Final action / nav loss", "Final grad norm", "STOP labels, % (samples)"], rows,
+                  ["l", "l", "l", "r", "r", "r", "r", "r", "r"])
+
+
+def probe_table(summary: dict[str, Any]) -> list[str]:
+    """The learnability probe per checkpoint: STOP at the demonstrations' ends, false STOP far from
+    the goal and first-chunk yaw sign, seen and unseen, each with the number of states behind it."""
+    rows = []
+    entries = [(BASELINE_LABEL["bc"], "`bc`", summary["probes"]["baselines"]["bc"])]
+    entries += [(VARIANT_LABEL[v], f"`{c.name}`", summary["probes"][v][c.name]) for v in VARIANTS for c in CONFIGS]
+    for model, config, probe in entries:
+        cells = []
+        for s in SPLITS:
+            r = probe.get(s) if probe is not None else None
+            if r is None:
+                cells += [MISSING] * 3
+                continue
+            cells += [fmt_rate(r["stop_at_end"], r["end_states"]), fmt_rate(r["false_stop"], r["far_states"]),
+                      fmt_rate(r["yaw_sign"], r["turn_states"])]
+        rows.append([model, config, *cells])
+    head = [f"{s.capitalize()} {h}" for s in SPLITS for h in ("STOP at end ↑", "false STOP ↓", "yaw sign ↑")]
+    return _table(["Model", "Configuration", *head], rows, ["l", "l"] + ["r"] * 6)
 
 
 def grpo_table(summary: dict[str, Any]) -> list[str]:
@@ -155,6 +194,12 @@ def encoder_table(summary: dict[str, Any]) -> list[str]:
     return _table(["Encoder", "Held-out measure (baseline)", "Pretrained", "Baseline"], rows, ["l", "l", "r", "r"])
 
 
+def _probe_far(summary: dict[str, Any]) -> str:
+    probes = [p for group in summary["probes"].values() for p in group.values() if p is not None]
+    far = sorted({p["far_m"] for p in probes if p.get("far_m") is not None})
+    return " / ".join(f"{f:g}" for f in far) if far else "`eval.probe_far_m`"
+
+
 def render(summary: dict[str, Any], figures: dict[str, str], notes: Sequence[str]) -> str:
     """The whole report; ``figures`` maps a caption to a path relative to REPORT.md."""
     recipe = summary["recipe"] or "unknown"
@@ -171,6 +216,7 @@ def render(summary: dict[str, Any], figures: dict[str, str], notes: Sequence[str
         f"{episodes} episodes of the frozen `homes` splits{on} (`sim/levels.py`), closed loop with "
         "receding-horizon replanning. "
         "TL and NE are in metres, OS, SR and SPL in percent; `-` marks a piece not run yet. "
+        "Beside each of our OS and SR, in brackets, its 95 % Wilson interval over the scored episodes. "
         "*Italic* rows are the paper's GN-Bench numbers (Tables 1 and 2 of the paper), for reference only: "
         "another benchmark at another model scale.",
         "",
@@ -192,6 +238,17 @@ def render(summary: dict[str, Any], figures: dict[str, str], notes: Sequence[str
         "A score at its baseline means the encoder carries none of that quantity into the prefix.",
         "",
         *encoder_table(summary),
+        "",
+        "## Learnability probe",
+        "",
+        "Open-loop plans of each checkpoint on the expert's demonstrations of the first episodes of each frozen "
+        "split (`wnm3d probe`, `rollout/probe.py`): how often the harness's STOP rule stops the first chunk at "
+        "a demonstration's last frame, how often it stops at states with more than "
+        f"{_probe_far(summary)} m of expert route left, and how often the first chunk turns the expert's way "
+        "where the expert turns (50 % is chance). Percent, with the number of states in brackets. "
+        "They say where a policy fails before SR does.",
+        "",
+        *probe_table(summary),
         "",
         "## Stage III diagnostics",
         "",

@@ -26,6 +26,12 @@ VARIANTS = ("3d", "2d")
 SPLITS = ("seen", "unseen")
 BASELINES = ("random", "forward", "oracle", "bc")  # bc: the behaviour-cloning baseline, a checkpoint of its own
 METRICS = ("TL", "NE", "OS", "SR", "SPL")
+RATES_WITH_INTERVALS = ("OS", "SR")  # each gets "<key>_ci95": its 95 % Wilson interval over the scored episodes
+# the learnability probe (`wnm3d probe`, rollout/probe.py): results/<variant>/<config>/probe.json and
+# results/baselines/bc/probe.json; per split, the figures kept from it
+PROBE_FILE = "probe.json"
+PROBE_KEYS = ("episodes", "end_states", "stop_at_end", "end_xy_path_median_m", "far_states", "false_stop",
+              "turn_states", "yaw_sign", "fwd_abs_err_m", "unplanned")
 
 
 @dataclass(frozen=True)
@@ -93,7 +99,39 @@ def read_metrics(folder: Path) -> dict[str, Any] | None:
     out: dict[str, Any] = {k: _finite(doc.get(k)) for k in METRICS}
     for k in ("episodes", "scored", "unreachable"):
         out[k] = int(doc.get(k, 0) or 0)
+    for k in RATES_WITH_INTERVALS:
+        out[f"{k}_ci95"] = rate_interval(out[k], out["scored"])
     out["note"] = str(doc.get("note") or "")
+    return out
+
+
+def rate_interval(rate: float | None, scored: int) -> list[float] | None:
+    """[low, high] of the 95 % Wilson interval of a rate over `scored` episodes (None: nothing scored).
+
+    A rate is a whole number of episodes over the scored ones, so the count is recovered exactly."""
+    from ..metrics import wilson_interval
+
+    if rate is None or scored <= 0:
+        return None
+    interval = wilson_interval(min(max(round(rate * scored), 0), scored), scored)
+    return None if interval is None else [interval[0], interval[1]]
+
+
+def read_probe(path: Path) -> dict[str, Any] | None:
+    """A probe JSON's figures per split, or None when it is absent or not a probe."""
+    doc = _read_json(path)
+    if not isinstance(doc, dict) or not isinstance(doc.get("splits"), dict):
+        return None
+    out: dict[str, Any] = {}
+    for split in SPLITS:
+        figures = doc["splits"].get(split)
+        if isinstance(figures, dict):
+            out[split] = {k: (figures.get(k) if isinstance(figures.get(k), int) and not isinstance(figures.get(k), bool)
+                              else _finite(figures.get(k))) for k in PROBE_KEYS}
+        else:
+            out[split] = None
+    out["far_m"] = _finite(doc.get("far_m"))
+    out["turn_rad"] = _finite(doc.get("turn_rad"))
     return out
 
 
@@ -146,6 +184,8 @@ def _training(ckpt: Path, config: Config) -> dict[str, Any]:
         "logged_steps": len(curve["step"]) if curve else 0,
         "final": {},
         "first": {},
+        # the share of samples with a STOP target (sft only; train/sft.py, sft.stop_region_m)
+        "stop_labels": _stop_labels(final),
     }
     if curve:
         for key, values in curve.items():
@@ -154,6 +194,13 @@ def _training(ckpt: Path, config: Config) -> dict[str, Any]:
             entry["first"][key] = values[0]
             entry["final"][key] = tail_mean(values)
     return entry
+
+
+def _stop_labels(final: Any) -> dict[str, Any] | None:
+    labels = final.get("stop_labels") if isinstance(final, dict) else None
+    if not isinstance(labels, dict) or not isinstance(labels.get("samples"), int):
+        return None
+    return {"samples": labels["samples"], "stop": labels.get("stop"), "share": _finite(labels.get("share"))}
 
 
 def _ridge(path: Path) -> dict[str, Any] | None:
@@ -221,6 +268,8 @@ def collect(run_dir: str | Path) -> dict[str, Any]:
     training = {v: {c.name: _training(ckpt / v / c.name, c) for c in CONFIGS} for v in VARIANTS}
     ridges = {v: {r: _ridge(run / "data" / v / f"{r}.ridge.json") for r in RIDGE_RECORDS} for v in VARIANTS}
     encoders = {name: _encoder(ckpt, name) for name in ENCODER_KEYS}
+    probes = {"baselines": {"bc": read_probe(results / "baselines" / "bc" / PROBE_FILE)},
+              **{v: {c.name: read_probe(results / v / c.name / PROBE_FILE) for c in CONFIGS} for v in VARIANTS}}
     missing = []
     for a in BASELINES:
         missing += [f"baseline {a} on {s}" for s in SPLITS if baselines[a][s] is None]
@@ -248,6 +297,7 @@ def collect(run_dir: str | Path) -> dict[str, Any]:
         "training": training,
         "flow_ridges": ridges,
         "encoders": encoders,
+        "probes": probes,
         "missing": missing,
         "issues": issues,
         "paper": {"table1": paper.TABLE1, "table2": paper.TABLE2},

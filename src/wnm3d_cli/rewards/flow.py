@@ -206,6 +206,10 @@ def load_flow_ridge(path: str | Path, recipe: Recipe) -> FlowRidge:
         doc = json.loads(path.read_text())
     except FileNotFoundError:
         raise UserError(f"flow ridge file not found: {path}") from None
+    except IsADirectoryError:
+        raise UserError(f"flow ridge {path} is a folder; give the .ridge.json file that fit-flow-ridge wrote") from None
+    except OSError as exc:
+        raise UserError(f"flow ridge file {path} is unreadable ({exc.strerror or exc})") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise UserError(f"flow ridge file {path} is not valid JSON ({exc})") from None
     if not isinstance(doc, dict) or doc.get("format") != RIDGE_FORMAT:

@@ -150,7 +150,7 @@ def bc_view(recipe: Recipe) -> dict[str, Any]:
 
     bc, m = asdict(recipe.bc), recipe.model
     arch = {k: bc[k] for k in ("views", "height", "width", "channels", "strides", "feature_width", "embed_width",
-                               "film", "hidden")}
+                               "film", "hidden", "modes")}
     return {"bc": arch, "frames": [recipe.sim.height, recipe.sim.width],
             "actions": [m.actions_per_block, m.action_dims, m.action_scale, m.action_width],
             "tokenizer": [m.context.vocab_size, m.dit.text_len]}
@@ -281,14 +281,17 @@ class BcAgent:
         """
         import torch
 
+        from ..models.bc import most_likely_block
+
         ids, mask = self.tokenizer(list(instructions))
         views = torch.from_numpy(np.ascontiguousarray(views))
         actions, stop = [], []
         with torch.inference_mode():
             for i in range(len(views)):
                 pair = [i, i]
-                a, s = self.model(views[pair].to(self.device), ids[pair].to(self.device), mask[pair].to(self.device))
-                actions.append(a[0].float().cpu().numpy())
+                a, logits, s = self.model(views[pair].to(self.device), ids[pair].to(self.device),
+                                          mask[pair].to(self.device))
+                actions.append(most_likely_block(a, logits)[0].float().cpu().numpy())
                 stop.append(float(torch.sigmoid(s[0].float())))
         m = self.recipe.model
         return (np.stack(actions) if actions else np.zeros((0, m.actions_per_block, m.action_dims), np.float32),

@@ -6,7 +6,10 @@ shards can share the folder) and, once every requested episode is logged, ``metr
 Metrics are always computed from the logged lines sorted by episode id, never from in-memory
 state, so a fresh run, a resumed run and any sharding give byte-identical ``metrics.json``.
 A folder that belongs to another configuration is refused rather than mixed; for a learned
-policy the configuration includes the checkpoint's identity (path, recipe hash, step, config digest).
+policy the configuration includes the checkpoint's identity (recipe hash, step, config digest and
+a digest of its files, weights included), not its path, so a run folder that is moved or copied resumes and re-evaluates from its log; run.json
+records the path relative to the results folder. Each command holds its folder's lock
+(:mod:`~wnm3d_cli.outputs`), one per shard set, so one shard never runs twice at once.
 
 Episodes run through the batched runner (:mod:`~wnm3d_cli.rollout.batched`), so a policy plans
 ``batch_size`` episodes per model call. With ``plots`` a sample of episodes is drawn on the
@@ -27,7 +30,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Iterator
 
 from ..errors import UserError
-from ..io import atomic_write_json, remove_stale_temporaries
+from ..io import TMP_MARK, atomic_write_json, remove_stale_temporaries
 from ..recipe import Recipe
 from ..sim.episodes import SPLITS, Episode, official_split, split_checksum
 from ..sim.levels import get_level
@@ -40,6 +43,7 @@ if TYPE_CHECKING:
     from .policy import PolicyAgent, PolicySpec
 
 RUN_FILE = "run.json"
+POLICY_PATH = "policy_path"  # run.json's record of the checkpoint's location, outside the identity
 EPISODES_FILE = "episodes.jsonl"
 METRICS_FILE = "metrics.json"
 PLOTS_DIR = "plots"
@@ -65,6 +69,7 @@ class EvalPlan:
     video: bool = False  # MP4s of the plotted episodes this call runs (policy only)
     device: str | None = None  # the policy's torch device (default: CUDA if present, else CPU)
     level: str = "full"  # the benchmark level whose frozen split this is (any policy runs on any level)
+    policy_fingerprint: str | None = None  # the checkpoint's content digest (train.checkpoint.checkpoint_fingerprint)
 
     @property
     def key(self) -> dict[str, Any]:
@@ -77,9 +82,17 @@ class EvalPlan:
             "recipe": self.recipe.name,
             "recipe_hash": self.recipe.hash,
         }
-        if self.policy is not None:
-            key["policy"] = self.policy.identity
+        if self.policy is not None:  # what the checkpoint is, not where it is (a moved run re-evaluates)
+            key["policy"] = {**{k: v for k, v in self.policy.identity.items() if k != "path"},
+                             "fingerprint": self.policy_fingerprint}
         return key
+
+    def record(self) -> dict[str, Any]:
+        """run.json: the key, plus where the checkpoint was relative to the results folder (a record
+        that stays true when the run folder is moved whole; never compared)."""
+        if self.policy is None:
+            return self.key
+        return {**self.key, POLICY_PATH: os.path.relpath(Path(self.policy.path).absolute(), self.out.absolute())}
 
     @property
     def run_id(self) -> str:
@@ -155,22 +168,48 @@ def plan_evaluation(out: str | Path, agent: str, split: str, seed: int, recipe: 
         raise UserError(f"--num-shards must be at least 1, got {num_shards}")
     if not 0 <= shard_index < num_shards:
         raise UserError(f"--shard-index must be in [0, {num_shards}), got {shard_index}")
+    fingerprint = None
+    if policy is not None:
+        from ..train.checkpoint import checkpoint_fingerprint
+
+        fingerprint = checkpoint_fingerprint(policy.path)
     plan = EvalPlan(Path(out), agent, split, seed, recipe, tuple(available[:episodes]), shard_index, num_shards,
-                    policy, batch_size, plots, video, device, level)
+                    policy, batch_size, plots, video, device, level, fingerprint)
     _check_folder(plan)
     return plan
 
 
+def _foreign_folder(folder: Path) -> str | None:
+    """What `folder` is when it is a dataset, a checkpoint or a training run (None otherwise)."""
+    if (folder / "meta" / "manifest.json").exists() or (folder / "meta" / "info.json").exists():
+        return "a dataset"
+    if (folder / "config.json").exists() and (folder / "model.safetensors").exists():
+        return "a checkpoint"
+    if (folder / "final" / "config.json").exists() or any(folder.glob("step-*/config.json")):
+        return "a training run"
+    return None
+
+
 def _check_folder(plan: EvalPlan) -> None:
+    from ..outputs import is_lock_file
+
     out = plan.out
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out} exists and is not a folder")
+    for folder in (out, *out.absolute().parents):
+        what = _foreign_folder(folder) if folder.is_dir() else None
+        if what is not None:
+            inside = "" if folder == out else f" inside {what} folder {folder}"
+            raise UserError(f"--out {out} is {what if not inside else 'a folder'}{inside}; results would mix with it: "
+                            f"give a folder of its own (e.g. under results/)")
     run_file = out / RUN_FILE
     if run_file.exists():
         try:
             stored = json.loads(run_file.read_text())
         except (OSError, json.JSONDecodeError):
             raise UserError(f"--out {out}: {RUN_FILE} is unreadable; use an empty folder") from None
+        if isinstance(stored, dict):
+            stored = {k: v for k, v in stored.items() if k != POLICY_PATH}
         if stored != plan.key:
             diff = ", ".join(
                 f"{k} {stored.get(k)!r}, not {plan.key[k]!r}" for k in plan.key if stored.get(k) != plan.key[k]
@@ -178,6 +217,18 @@ def _check_folder(plan: EvalPlan) -> None:
             raise UserError(f"--out {out} holds results of another evaluation ({diff}); use another folder")
     elif (out / EPISODES_FILE).exists() or (out / METRICS_FILE).exists():
         raise UserError(f"--out {out} holds results without {RUN_FILE}; use another folder")
+    elif out.is_dir() and any(not (is_lock_file(p.name) or p.name.startswith(TMP_MARK)) for p in out.iterdir()):
+        raise UserError(f"--out {out} is not empty and holds no evaluation; use an empty or new folder")
+    metrics = out / METRICS_FILE
+    if metrics.exists():
+        try:
+            finished = json.loads(metrics.read_text()).get("episodes")
+        except (OSError, json.JSONDecodeError, AttributeError):
+            finished = None
+        if isinstance(finished, int) and finished > len(plan.episodes):
+            raise UserError(f"--out {out} holds the finished {finished}-episode evaluation; --episodes "
+                            f"{len(plan.episodes)} would replace its {METRICS_FILE} with fewer: use another --out "
+                            f"(or ask for at least {finished} episodes)")
 
 
 @contextlib.contextmanager
@@ -288,7 +339,7 @@ def evaluate(plan: EvalPlan, on_episode: Callable[[EpisodeLog, int, int], None] 
             remove_stale_temporaries(folder)
     run_file = plan.out / RUN_FILE
     if not run_file.exists():
-        atomic_write_json(run_file, plan.key)
+        atomic_write_json(run_file, plan.record())
     stale = plan.out / METRICS_FILE
     if stale.exists():  # a summary of a different episode count must not outlive this request
         try:

@@ -46,6 +46,15 @@ def stop_cut(block: np.ndarray, cfg: EvalConfig) -> tuple[int, str | None]:
     return len(block), None
 
 
+def stops_at_once(block: np.ndarray, cfg: EvalConfig) -> bool:
+    """Whether `stop_cut` ends the episode before any action of `block` runs: STOP here and now.
+
+    A block that moves and then reaches a zero action also stops, but only where it has moved to;
+    the STOP-label share and the learnability probe ask about stopping at the current state."""
+    count, reason = stop_cut(block, cfg)
+    return reason is not None and count == 0
+
+
 @dataclass(frozen=True)
 class PrivilegedState:
     """Simulator truth. Only the built-in oracle may read it; a real policy must not."""

@@ -108,6 +108,27 @@ def inspect_policy(path: str | Path, recipe: Recipe | None = None, variant: str 
     return PolicySpec(ckpt.path.resolve(), recipe, ckpt_recipe, dict(ckpt.config), digest)
 
 
+def check_device(device: str | None, flag: str = "--device") -> str | None:
+    """A torch device string the policy can run on, or a UserError naming what is wrong (None passes)."""
+    if device is None:
+        return None
+    try:
+        parsed = torch.device(device)
+    except (RuntimeError, ValueError, TypeError):
+        raise UserError(f"{flag} {device!r} is not a torch device; use cpu, cuda or cuda:N") from None
+    if parsed.type == "cuda":
+        if not torch.cuda.is_available():
+            raise UserError(f"{flag} {device}: CUDA is not available on this machine; use --device cpu")
+        count = torch.cuda.device_count()
+        if parsed.index is not None and parsed.index >= count:
+            raise UserError(f"{flag} {device}: this machine has {count} CUDA device(s), cuda:0 to cuda:{count - 1}")
+    elif parsed.type not in ("cpu", "mps"):
+        raise UserError(f"{flag} {device!r}: only cpu and cuda devices are supported")
+    elif parsed.type == "mps" and not torch.backends.mps.is_available():
+        raise UserError(f"{flag} {device}: MPS is not available on this machine; use --device cpu")
+    return device
+
+
 def policy_device(shard_index: int = 0) -> str:
     """This worker's device: with torchrun on one node rank r drives GPU r (r mod the GPU count)."""
     if torch.cuda.is_available():

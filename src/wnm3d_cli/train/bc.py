@@ -24,28 +24,21 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ..data.loader import SampleSpec, build_sample
+from ..data.loader import SampleSpec, build_sample, remaining_route
 from ..data.normalize import ActionNormalizer
 from ..data.reader import DatasetReader
 from ..errors import UserError
 from ..models.bc import MODEL_NAME, area_downsample, build_bc_model, tokenizer_for
 from ..recipe import Recipe
-from .checkpoint import resume_run, run_steps
+from .checkpoint import relative_location, resume_run, run_steps
 from .distributed import Distributed
 from .parallel import Placement
 from .sft import TrainingDiverged, cosine_lambda
 
 
-def remaining_route_m(route: np.ndarray) -> np.ndarray:
-    """Length (m) of the route still ahead of each of its points; 0 at the last one."""
-    route = np.asarray(route, dtype=np.float64).reshape(-1, 2)
-    steps = np.hypot(*np.diff(route, axis=0).T) if len(route) > 1 else np.zeros(0)
-    return np.concatenate([np.cumsum(steps[::-1])[::-1], [0.0]])
-
-
 def stop_labels(route: np.ndarray, radius_m: float) -> np.ndarray:
     """1.0 where the remaining route is at most ``radius_m`` (the agent should stop there), else 0.0."""
-    return (remaining_route_m(route) <= radius_m).astype(np.float32)
+    return (remaining_route(route) <= radius_m).astype(np.float32)
 
 
 class BcFrames:
@@ -116,14 +109,23 @@ def step_samples(seed: int, step: int, count: int, frames: int) -> np.ndarray:
 
 
 def bc_loss(model, batch: dict[str, torch.Tensor], stop_weight: float) -> tuple[torch.Tensor, dict[str, float]]:
-    """MSE on the normalised first-block actions (real dims only) + ``stop_weight`` x BCE on STOP."""
-    actions, stop = model(batch["views"], batch["ids"], batch["mask"])
-    action_loss = F.mse_loss(actions, batch["actions"])
+    """Winner-takes-all MSE on the normalised first-block actions (real dims only), cross-entropy
+    naming the winning candidate, and ``stop_weight`` x BCE on STOP.
+
+    Each row's action loss is the MSE of its closest candidate only (with one mode: the plain MSE,
+    and the cross-entropy of a single logit is 0), so candidates specialise to the modes of the
+    expert's blocks and the logits learn which one the state calls for.
+    """
+    actions, logits, stop = model(batch["views"], batch["ids"], batch["mask"])
+    per_mode = (actions - batch["actions"][:, None]).pow(2).mean(dim=(2, 3))  # [B, modes]
+    winner = per_mode.detach().argmin(dim=1)
+    action_loss = per_mode.gather(1, winner[:, None]).mean()
+    mode_loss = F.cross_entropy(logits, winner)
     stop_loss = F.binary_cross_entropy_with_logits(stop, batch["stop"])
     accuracy = ((stop > 0).float() == batch["stop"]).float().mean()
-    terms = {"action_loss": float(action_loss.detach()), "stop_loss": float(stop_loss.detach()),
-             "stop_accuracy": float(accuracy)}
-    return action_loss + stop_weight * stop_loss, terms
+    terms = {"action_loss": float(action_loss.detach()), "mode_loss": float(mode_loss.detach()),
+             "stop_loss": float(stop_loss.detach()), "stop_accuracy": float(accuracy)}
+    return action_loss + mode_loss + stop_weight * stop_loss, terms
 
 
 def _adamw(params, **kw) -> torch.optim.AdamW:
@@ -159,8 +161,10 @@ class BcTrainer:
         self.total_steps = settings.steps or recipe.bc.steps
         self.run_config = {
             "model": MODEL_NAME,
-            "data": str(Path(settings.data).resolve()),
+            # where the data is, relative to the run folder (a record), and what it is (the identity)
+            "data": relative_location(settings.data, settings.out),
             "data_hash": self.reader.info["data_recipe_hash"],
+            "data_fingerprint": self.reader.fingerprint,
             "total_steps": self.total_steps,
             "batch_size": recipe.bc.batch_size,
         }

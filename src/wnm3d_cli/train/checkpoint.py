@@ -23,6 +23,7 @@ from safetensors.torch import load_file, save_file
 from .. import __version__
 from ..errors import UserError
 from ..io import atomic_dir, canonical_json, remove_stale_temporaries
+from ..outputs import is_lock_file
 from ..recipe import Recipe, first_difference, recipe_from_dict
 from .distributed import Distributed
 
@@ -52,13 +53,71 @@ class Checkpoint:
         return json.loads((self.path / "action_stats.json").read_text())
 
     def state_dict(self) -> dict[str, torch.Tensor]:
-        return load_file(self.path / "model.safetensors")
+        """The stored weights: THE reader of `model.safetensors`; any failure to read it is a UserError."""
+        path = self.path / "model.safetensors"
+        try:
+            return load_file(path)
+        except Exception as exc:  # SafetensorError (truncated, corrupt), OSError, MemoryError of a bad header
+            raise UserError(f"checkpoint {self.path}: model.safetensors is truncated or corrupt "
+                            f"({_first_line(exc)}); {_remedy(self.path)}") from None
+
+    def load_into(self, module: torch.nn.Module, what: str, **kwargs: Any) -> None:
+        """Load the stored weights into `module` (strict unless told otherwise); a missing, unexpected or
+        misshapen tensor is a UserError naming the checkpoint."""
+        state = self.state_dict()
+        try:
+            module.load_state_dict(state, **kwargs)
+        except (RuntimeError, KeyError, ValueError) as exc:
+            raise UserError(f"{what} ({self.path}) does not fit this model ({_first_line(exc)}); "
+                            f"it was saved by another model or edited") from None
 
     def training_state(self) -> dict[str, Any]:
         folder = self.path / "training_state"
-        state = json.loads((folder / "state.json").read_text())
-        state["optimizer"] = torch.load(folder / "optimizer.pt", map_location="cpu", weights_only=False)
+        try:
+            state = json.loads((folder / "state.json").read_text())
+            state["optimizer"] = torch.load(folder / "optimizer.pt", map_location="cpu", weights_only=False)
+        except Exception as exc:  # missing, truncated (EOFError, UnpicklingError, RuntimeError) or not JSON
+            raise UserError(f"checkpoint {self.path}: training_state/ is unreadable ({_first_line(exc)}); "
+                            f"{_remedy(self.path)}") from None
         return state
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
+
+
+def _remedy(path: Path) -> str:
+    if STEP_DIR.match(path.name):
+        return f"delete {path} to resume from the checkpoint before it"
+    return "restore it from a copy or train it again"
+
+
+def relative_location(path: str | Path, run: str | Path) -> str:
+    """Where an input is, as stored in a run folder: relative to that folder, so the record stays
+    true when the run folder is moved or copied with its inputs. Identity never rests on it."""
+    import os
+
+    return os.path.relpath(Path(path).absolute(), Path(run).absolute())
+
+
+def checkpoint_fingerprint(ckpt: "Checkpoint | str | Path") -> str:
+    """A checkpoint's content identity: one digest of its config.json, recipe.toml, action_stats.json
+    and model.safetensors (read in blocks; seconds per GB). It holds no path, so a moved or copied
+    checkpoint keeps it, and the same config with other weights or statistics does not."""
+    import hashlib
+
+    path = ckpt.path if isinstance(ckpt, Checkpoint) else open_checkpoint(ckpt).path
+    digest = hashlib.sha256()
+    for name in ("config.json", "recipe.toml", "action_stats.json", "model.safetensors"):
+        digest.update(name.encode() + b"\0")
+        try:
+            with open(path / name, "rb") as fh:
+                while block := fh.read(1 << 24):
+                    digest.update(block)
+        except OSError as exc:
+            raise UserError(f"checkpoint {path}: {name} is unreadable ({_first_line(exc)})") from None
+    return digest.hexdigest()[:16]
 
 
 def save_checkpoint(
@@ -110,10 +169,30 @@ def open_checkpoint(path: str | Path) -> Checkpoint:
         config = json.loads(config_path.read_text())
     except json.JSONDecodeError:
         raise UserError(f"{config_path} is not valid JSON") from None
+    if not isinstance(config, dict):
+        raise UserError(f"{config_path} is not a checkpoint config (a JSON object expected)")
     for name in ("model.safetensors", "recipe.toml", "action_stats.json"):
-        if not (path / name).exists():
+        if not (path / name).is_file():
             raise UserError(f"checkpoint {path} is incomplete ({name} missing)")
-    return Checkpoint(path, config)
+    ckpt = Checkpoint(path, config)
+    _check_consistent(ckpt)
+    return ckpt
+
+
+def _check_consistent(ckpt: Checkpoint) -> None:
+    """config.json and recipe.toml must describe one model: an edited or mixed checkpoint is refused
+    before anything trusts one of them (the variant picks the network, the recipe its sizes)."""
+    import tomllib
+
+    try:
+        table = tomllib.loads((ckpt.path / "recipe.toml").read_text())
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise UserError(f"checkpoint {ckpt.path}: recipe.toml is unreadable ({_first_line(exc)})") from None
+    model = table.get("model") if isinstance(table.get("model"), dict) else {}
+    for key, stored in (("variant", model.get("variant", "3d")), ("recipe_name", table.get("name", "paper"))):
+        if key in ckpt.config and ckpt.config[key] != stored:
+            raise UserError(f"checkpoint {ckpt.path} contradicts itself: config.json says {key} "
+                            f"{ckpt.config[key]!r}, recipe.toml {stored!r}; restore it from a copy or train it again")
 
 
 def latest_checkpoint(run: Path) -> Checkpoint | None:
@@ -133,12 +212,14 @@ def open_run(out: Path, expected: dict[str, Any]) -> tuple[bool, Checkpoint | No
     Refuses a folder that holds another run (a config value differing from ``expected``) or other
     files and no checkpoint, so a stale ``--out`` is never trained over.
     """
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} is a file, not a folder; give a folder path")
     if (out / FINAL / "config.json").exists():
         _check_same_run(open_checkpoint(out / FINAL).config, expected, out)
         return True, None
     latest = latest_checkpoint(out)
     if latest is None:
-        if out.exists() and any(p for p in out.iterdir() if p.name != "metrics.jsonl"):
+        if out.exists() and any(p for p in out.iterdir() if p.name != "metrics.jsonl" and not is_lock_file(p.name)):
             raise UserError(f"{out} is not empty and holds no checkpoint of this run; use another --out")
         return False, None
     _check_same_run(latest.config, expected, out)
@@ -217,8 +298,16 @@ def truncate_log(path: Path, step: int, key: str = "step") -> None:
     path.write_text("".join(line + "\n" for line in kept))
 
 
+# Where a run's inputs were (stored relative to the run folder, see `relative_location`): a record,
+# not an identity. A run folder moved or copied with its inputs resumes; what the inputs are is
+# compared through the content keys beside these (recipe hashes, dataset and checkpoint fingerprints).
+LOCATION_KEYS = frozenset({"data", "init"})
+
+
 def _check_same_run(config: dict[str, Any], expected: dict[str, Any], out: Path) -> None:
     for key, value in expected.items():
+        if key in LOCATION_KEYS:
+            continue
         if config.get(key) != value:
             raise UserError(f"{out} holds another run ({key} is {config.get(key)!r} there, {value!r} here); "
                             f"use another --out")

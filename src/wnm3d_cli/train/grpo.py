@@ -49,7 +49,9 @@ from ..recipe import Recipe
 from ..rewards import RewardRecord, load_flow_ridge, score_sample
 from ..rollout.policy import MIN_ROWS, decode_actions, paired_velocity_fns
 from ..sim.scene import Scene, load_scene
-from .checkpoint import check_compatible, open_checkpoint, require_world_model, resume_run, run_steps
+from .checkpoint import (
+    check_compatible, checkpoint_fingerprint, open_checkpoint, relative_location, require_world_model, resume_run, run_steps,
+)
 from .distributed import Distributed
 from .grpo_objective import StratumRatios, group_advantages, group_spread, ratio_stats, stage3_loss
 from .objective import frame_to_image, frames_to_video, require_embedded_context
@@ -152,11 +154,14 @@ class GrpoTrainer:
                             f"{g.condition_batch}")
         self.run_config = {
             "stage": 3,
-            "init": str(Path(settings.init).resolve()),
+            # where the inputs are, relative to the run folder (a record), and what they are (the identity)
+            "init": relative_location(self.init.path, settings.out),
             "init_step": self.init.step,
             "init_stage": self.init.config.get("stage"),
-            "data": str(Path(settings.data).resolve()),
+            "init_fingerprint": checkpoint_fingerprint(self.init),
+            "data": relative_location(settings.data, settings.out),
             "data_hash": reader.info["data_recipe_hash"],
+            "data_fingerprint": reader.fingerprint,
             "records": len(self.records),
             "flow_ridge": None if settings.flow_ridge is None else file_digest(settings.flow_ridge),
             "total_steps": g.updates,
@@ -167,7 +172,7 @@ class GrpoTrainer:
     def build(self) -> None:
         g = self.recipe.grpo
         self.model = build_model(self.recipe, seed=g.seed)
-        self.model.load_state_dict(self.init.state_dict())
+        self.init.load_into(self.model, f"--init {self.s.init}")
         self.model = self.placement.place(self.model.train())
         self.params = self.model.trainable_parameters()
         self.optimizer = torch.optim.AdamW(self.params, lr=g.lr, betas=g.betas, eps=g.eps,

@@ -54,10 +54,20 @@ class Conditioning:
 
 
 def encode_batch(model: WorldActionModel, batch: dict) -> Conditioning:
-    """Frozen encodings (VAE latents of [I_t, future]) and the differentiable prefix and context."""
-    video = frames_to_video(torch.cat([batch["current"][:, None], batch["future"]], dim=1))
-    latents = model.encode_video(video).float()  # flow targets stay fp32 under bf16 autocast
-    prefix = model.encode_prefix(frames_to_video(batch["history"]))
+    """Frozen encodings (VAE latents of [I_t, future]) and the differentiable prefix and context.
+
+    A batch from a per-frame cache (data/encoded_samples.py) carries ``video_latents`` and/or
+    ``history_levels`` in place of the frames they come from: the same numbers, not recomputed.
+    """
+    if "video_latents" in batch:
+        latents = batch["video_latents"].float()
+    else:
+        video = frames_to_video(torch.cat([batch["current"][:, None], batch["future"]], dim=1))
+        latents = model.encode_video(video).float()  # flow targets stay fp32 under bf16 autocast
+    if "history_levels" in batch:  # [B, K, L, H_s, W_s, 2C] -> the adapter's L levels
+        prefix = model.prefix_from_features([lv.contiguous() for lv in batch["history_levels"].float().unbind(2)])
+    else:
+        prefix = model.encode_prefix(frames_to_video(batch["history"]))
     tokens, mask = model.tokenize(list(batch["instruction"]))
     context = model.encode_context(frame_to_image(batch["current"]), tokens, mask)
     return Conditioning(prefix, context, latents)
@@ -83,5 +93,6 @@ def world_action_objective(model: WorldActionModel, batch: dict, *, seed: int, s
     v_video, v_action = model.velocity(cond.prefix, context, cat("video_noisy"), cat("action_noisy"), cat("sigma_blocks"))
     w = cat("weight_blocks")
     loss, terms = world_action_loss(v_video.float(), cat("video_target"), w, v_action.float(), cat("action_target"), w[:, 1:],
-                                    batch["action_mask"][0], lambda_a=flow.action_loss_weight)
+                                    batch["action_mask"][0], lambda_a=flow.action_loss_weight,
+                                    action_reduction=flow.action_loss_reduction)
     return loss, {"visual_loss": float(terms["visual"]), "action_loss": float(terms["action"])}

@@ -104,9 +104,15 @@ class Placement:
         from torch.distributed.checkpoint.state_dict import StateDictOptions, set_model_state_dict, set_optimizer_state_dict
 
         full = StateDictOptions(full_state_dict=True)
-        saved = ckpt.training_state()["optimizer"]
-        set_model_state_dict(model, ckpt.state_dict(), options=full)
-        set_optimizer_state_dict(model, optimizer, saved["optimizer"], options=full)
+        saved = ckpt.training_state()["optimizer"]  # both readers turn an unreadable file into a UserError
+        state = ckpt.state_dict()
+        try:
+            set_model_state_dict(model, state, options=full)
+            set_optimizer_state_dict(model, optimizer, saved["optimizer"], options=full)
+        except (RuntimeError, KeyError, ValueError, TypeError) as exc:
+            raise UserError(f"checkpoint {ckpt.path} does not fit this run ({type(exc).__name__}: "
+                            f"{(str(exc).strip().splitlines() or [''])[0]}); delete it to resume from the one "
+                            f"before it") from None
         return saved
 
 

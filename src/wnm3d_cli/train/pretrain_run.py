@@ -21,7 +21,7 @@ from ..errors import UserError
 from ..models.geometry import GeometryEncoder, prepare_geometry_input
 from ..models.vae import CausalVideoVAE
 from ..recipe import Recipe
-from .checkpoint import FINAL, open_checkpoint, open_run, prune, save_checkpoint, step_path
+from .checkpoint import FINAL, open_checkpoint, open_run, prune, relative_location, save_checkpoint, step_path
 from .pretrain import evaluate_geometry, evaluate_vae, fit_latent_stats, train_geometry, train_vae
 
 HOLDOUT_MOD = 10
@@ -93,7 +93,7 @@ def pretrain(module: str, recipe: Recipe, data: Path, out: Path, on_step=None, m
         model = CausalVideoVAE(cfg) if module == "vae" else GeometryEncoder(cfg)
     start, opt_state = 0, None
     if latest is not None:
-        model.load_state_dict(latest.state_dict())
+        latest.load_into(model, f"the {module} checkpoint being resumed")
         start, opt_state = latest.step, latest.training_state()["optimizer"]
     steps = cfg.pretrain_steps
     stop = steps if max_steps is None else min(steps, max_steps)
@@ -107,7 +107,7 @@ def pretrain(module: str, recipe: Recipe, data: Path, out: Path, on_step=None, m
 
     def save(path: Path, step: int, optimizer_state, extra: dict) -> None:
         save_checkpoint(path, model_state=model.state_dict(), recipe=recipe, action_stats=reader.stats.get("action", {}),
-                        step=step, config={"module": module, "data": str(Path(data).resolve()), **extra},
+                        step=step, config={"module": module, "data": relative_location(data, out), **extra},
                         optimizer_state=optimizer_state, training_state={"step": step})
 
     def checkpointing(step: int, terms: dict, optimizer) -> None:

@@ -19,11 +19,14 @@ from torch.utils.data import ConcatDataset, default_collate
 
 from ..errors import UserError
 from ..recipe import Recipe
-from ..data.loader import SampleSpec, TrajectorySamples
+from ..data.loader import SampleSpec, TrajectorySamples, stop_label_share
+from ..data.encoded_samples import with_frame_cache
 from ..data.normalize import ActionNormalizer
 from ..data.reader import DatasetReader
 from ..models.world_model import WorldActionModel, build_model
-from .checkpoint import check_compatible, open_checkpoint, require_world_model, resume_run, run_steps
+from .checkpoint import (
+    check_compatible, checkpoint_fingerprint, open_checkpoint, relative_location, require_world_model, resume_run, run_steps,
+)
 from .distributed import Distributed
 from .objective import require_embedded_context, world_action_objective
 from .parallel import Placement
@@ -87,6 +90,9 @@ class SftTrainer:
         m, sft = recipe.model, recipe.sft
         if not settings.data:
             raise UserError("sft needs at least one --data folder")
+        for flag, value in (("--max-steps", settings.max_steps), ("--epochs", settings.epochs)):
+            if value is not None and value < 1:
+                raise UserError(f"{flag} must be at least 1, got {value}")
         self.readers = [DatasetReader(d, recipe, kinds=("astar", "dagger")) for d in settings.data]
         self.init = open_checkpoint(settings.init) if settings.init is not None else None
         if self.init is not None:
@@ -99,8 +105,7 @@ class SftTrainer:
             if not _normalizer_matches(reader.normalizer(m.action_scale, m.action_width), self.normalizer):
                 raise UserError(f"{reader.folder} has other action statistics than "
                                 f"{'the --init checkpoint' if self.init else settings.data[0]}; train it from its own lineage")
-        horizon = m.blocks * m.actions_per_block
-        spec = SampleSpec(m.history, horizon, self.normalizer)
+        spec = SampleSpec.from_recipe(recipe, self.normalizer)  # with the STOP region (sft.stop_region_m)
         self.datasets = [self._dataset(r, spec) for r in self.readers]
         self.dataset = ConcatDataset(self.datasets)
         self.epochs = settings.epochs or (sft.stage2_epochs if self.init else sft.stage1_epochs)
@@ -111,12 +116,18 @@ class SftTrainer:
         self.total_steps = self.epochs * self.steps_per_epoch
         self.run_config = {
             "stage": 2 if self.init else 1,
-            "data": [str(Path(d).resolve()) for d in settings.data],
+            # where the inputs are, relative to the run folder (a record), and what they are (the identity)
+            "data": [relative_location(d, settings.out) for d in settings.data],
             "data_hashes": [r.info["data_recipe_hash"] for r in self.readers],
-            "init": str(Path(settings.init).resolve()) if settings.init else None,
+            "data_fingerprints": [r.fingerprint for r in self.readers],
+            "init": relative_location(self.init.path, settings.out) if self.init else None,
+            "init_fingerprint": checkpoint_fingerprint(self.init) if self.init else None,
             "epochs": self.epochs,
             "total_steps": self.total_steps,
             "batch_size": self.batch,
+            # samples whose target's first block the harness's STOP rule stops on, over the whole run
+            # (exact: the draws are functions of seed, epoch and episode); the report shows the share
+            "stop_labels": stop_label_share(self.datasets, self.epochs, recipe.eval),
         }
 
     def _dataset(self, reader: DatasetReader, spec: SampleSpec):
@@ -132,9 +143,12 @@ class SftTrainer:
         recipe = self.recipe
         self.model = build_model(recipe, seed=recipe.sft.seed)
         if self.init is not None:
-            self.model.load_state_dict(self.init.state_dict())
+            self.init.load_into(self.model, f"--init {self.s.init}")
         else:
             self._load_frozen()
+        # the per-frame encoder cache (`wnm3d encode-frames`) where a dataset has one for these encoders
+        self.datasets = [with_frame_cache(ds, self.model, recipe) for ds in self.datasets]
+        self.dataset = ConcatDataset(self.datasets)
         self.model = self.placement.place(self.model.train())
         sft = recipe.sft
         self.params = self.model.trainable_parameters()
