@@ -18,14 +18,12 @@ from .frame_cache import FrameFeatures, open_frame_cache
 from .loader import TrajectorySamples, build_sample, history_indices
 
 
-class EncodedTrajectorySamples:
-    """A :class:`~wnm3d_cli.data.loader.TrajectorySamples` whose frozen encodings come from the cache.
+class _Cached:
+    """A dataset wrapped to read the cache: everything but its samples (length, epochs, times, STOP
+    flags) is the wrapped dataset's."""
 
-    Everything else (length, epochs, times, STOP flags) is the wrapped dataset's.
-    """
-
-    def __init__(self, base: TrajectorySamples, features: FrameFeatures, variant: str):
-        self.base, self.features, self.variant = base, features, variant
+    def __init__(self, base, features: FrameFeatures):
+        self.base, self.features = base, features
 
     def __getattr__(self, name):
         if name == "base":  # not set yet (unpickling): no recursion
@@ -34,6 +32,14 @@ class EncodedTrajectorySamples:
 
     def __len__(self) -> int:
         return len(self.base)
+
+
+class EncodedTrajectorySamples(_Cached):
+    """A :class:`~wnm3d_cli.data.loader.TrajectorySamples` whose frozen encodings come from the cache."""
+
+    def __init__(self, base: TrajectorySamples, features: FrameFeatures, variant: str):
+        super().__init__(base, features)
+        self.variant = variant
 
     def __getitem__(self, i: int) -> dict:
         base = self.base
@@ -69,21 +75,10 @@ class EncodedTrajectorySamples:
         return out
 
 
-class EncodedChunkSamples:
+class EncodedChunkSamples(_Cached):
     """A DAgger :class:`~wnm3d_cli.data.dagger.ChunkSamples` (WNM-3D) whose history views come from
     the cache of its rollout frames; the chunk's future is the expert's, rendered for that chunk
     alone, so its latents stay computed per sample."""
-
-    def __init__(self, base, features: FrameFeatures):
-        self.base, self.features = base, features
-
-    def __getattr__(self, name):
-        if name == "base":  # not set yet (unpickling): no recursion
-            raise AttributeError(name)
-        return getattr(self.base, name)
-
-    def __len__(self) -> int:
-        return len(self.base)
 
     def __getitem__(self, i: int) -> dict:
         return self.sample_at(i)
