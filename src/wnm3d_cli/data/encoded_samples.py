@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from .frame_cache import FrameFeatures, open_frame_cache
-from .loader import TrajectorySamples, build_sample, history_indices
+from .loader import TrajectorySamples, build_sample, history_indices, sample_targets
 
 
 class _Cached:
@@ -57,12 +57,7 @@ class EncodedTrajectorySamples(_Cached):
         h = k if history_rgb else 0
         out = {
             "current": torch.from_numpy(np.ascontiguousarray(frames[h])),
-            "actions": torch.from_numpy(s["actions"]),
-            "actions_raw": torch.from_numpy(s["actions_raw"]),
-            "action_mask": torch.from_numpy(s["action_mask"]),
-            "instruction": base.instructions[i],
-            "episode_index": episode,
-            "t": t,
+            **sample_targets(s, base.instructions[i], episode, t),
         }
         if history_rgb:
             out["history"] = torch.from_numpy(np.ascontiguousarray(frames[:k]))

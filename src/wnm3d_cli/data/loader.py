@@ -188,10 +188,18 @@ class TrajectorySamples(Dataset):
             "history": torch.from_numpy(np.ascontiguousarray(frames[:k])),
             "current": torch.from_numpy(np.ascontiguousarray(frames[k])),
             "future": torch.from_numpy(np.ascontiguousarray(frames[k + 1 :])),
-            "actions": torch.from_numpy(s["actions"]),
-            "actions_raw": torch.from_numpy(s["actions_raw"]),
-            "action_mask": torch.from_numpy(s["action_mask"]),
-            "instruction": self.instructions[i],
-            "episode_index": episode,
-            "t": t,
+            **sample_targets(s, self.instructions[i], episode, t),
         }
+
+
+def sample_targets(s: dict, instruction: str, episode: int, t: int) -> dict:
+    """A sample's fields besides its frames (actions, mask, instruction, where it was drawn): the
+    same whether the frames are decoded or their encodings come from the per-frame cache."""
+    return {
+        "actions": torch.from_numpy(s["actions"]),
+        "actions_raw": torch.from_numpy(s["actions_raw"]),
+        "action_mask": torch.from_numpy(s["action_mask"]),
+        "instruction": instruction,
+        "episode_index": episode,
+        "t": t,
+    }
