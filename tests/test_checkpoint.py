@@ -38,6 +38,23 @@ def test_round_trip(tmp_path):
     assert state["epoch"] == 2 and state["optimizer"]["param_groups"][0]["lr"] == 0.1
 
 
+def test_a_broken_recipe_is_one_line_naming_the_flag_and_the_digest_names_the_config(tmp_path):
+    path = _save(tmp_path, 10)
+    digest = open_checkpoint(path).config_digest()
+    assert len(digest) == 16 and digest == open_checkpoint(_save(tmp_path / "again", 10)).config_digest()
+    assert open_checkpoint(_save(tmp_path / "other", 11)).config_digest() != digest  # another step's config
+    (path / "recipe.toml").write_text("[model\n")
+    with pytest.raises(UserError, match=r"recipe.toml is unreadable \(") as caught:
+        open_checkpoint(path)
+    assert "\n" not in str(caught.value)
+    (path / "recipe.toml").write_text('name = "smoke"\n[model]\nwidht = 3\n')
+    with pytest.raises(UserError, match=r"^--init x: its recipe.toml is invalid \(.*widht") as caught:
+        open_checkpoint(path).recipe("--init x")
+    assert "\n" not in str(caught.value)
+    with pytest.raises(UserError, match=f"^{path}: its recipe.toml is invalid"):
+        open_checkpoint(path).recipe()
+
+
 def test_newest_complete_checkpoint_wins_and_temporaries_go(tmp_path):
     _save(tmp_path, 5)
     _save(tmp_path, 20)

@@ -54,6 +54,23 @@ def perturb(module: torch.nn.Module, seed: int, scale: float = 0.05) -> torch.nn
     return module
 
 
+def tiny_dit(cfg: DitConfig, clip_dim: int | None = None) -> WorldActionDiT:
+    """The options' DiT at test size: 4 latent channels, 8 action dims, 2 blocks of 4 actions, a
+    5 x 2 x 4 latent grid and a 1 x 2 x 2 prefix patch (clip_dim: Wan2.1-I2V's CLIP branch)."""
+    kw = {} if clip_dim is None else {"clip_dim": clip_dim}
+    return WorldActionDiT(cfg, 4, 8, 2, 4, (5, 2, 4), (1, 2, 2), **kw)
+
+
+def tiny_inputs(seed: int, context_len: int) -> dict[str, torch.Tensor]:
+    """One float64 sample for :func:`tiny_dit`: prefix, video latents, actions, block noise levels, context."""
+    g = torch.Generator().manual_seed(seed)
+    return {"prefix": torch.randn(1, 4, 32, generator=g, dtype=torch.float64),
+            "video": torch.randn(1, 4, 5, 2, 4, generator=g, dtype=torch.float64),
+            "actions": torch.randn(1, 8, 8, generator=g, dtype=torch.float64),
+            "sigma_blocks": torch.rand(1, 3, generator=g, dtype=torch.float64),
+            "context": torch.randn(1, context_len, 16, generator=g, dtype=torch.float64)}
+
+
 # ---- the defaults are today's ------------------------------------------------------------------
 
 # Measured with the code before these options existed (every parameter perturbed with seed 11, inputs
@@ -147,17 +164,12 @@ def test_dreamzero_mask_cuts_earlier_actions_from_later_blocks():
     """One layer: block 2's outputs see block-1 actions under the paper's rule, not under the released code's."""
     cfg = DitConfig(dim=32, layers=1, heads=2, ffn_dim=64, freq_dim=16, text_dim=16, text_len=6, image_tokens=2,
                     action_hidden=16)
-    g = torch.Generator().manual_seed(3)
-    x = {"prefix": torch.randn(1, 4, 32, generator=g, dtype=torch.float64),
-         "video": torch.randn(1, 4, 5, 2, 4, generator=g, dtype=torch.float64),
-         "actions": torch.randn(1, 8, 8, generator=g, dtype=torch.float64),
-         "sigma_blocks": torch.rand(1, 3, generator=g, dtype=torch.float64),
-         "context": torch.randn(1, 6, 16, generator=g, dtype=torch.float64)}
+    x = tiny_inputs(3, context_len=6)
     moved = dict(x, actions=x["actions"].clone())
     moved["actions"][:, :4] += 1.0  # action block 1
     for rule, reaches in (("paper", True), ("dreamzero", False)):
         torch.manual_seed(0)
-        dit = perturb(WorldActionDiT(replace(cfg, block_mask=rule), 4, 8, 2, 4, (5, 2, 4), (1, 2, 2)).double(), 1)
+        dit = perturb(tiny_dit(replace(cfg, block_mask=rule)).double(), 1)
         v, a = dit(**x)
         v2, a2 = dit(**moved)
         changed = max((v[:, :, 3:] - v2[:, :, 3:]).abs().max().item(), (a[:, 4:] - a2[:, 4:]).abs().max().item())
@@ -218,13 +230,8 @@ def test_separate_image_attention_splits_the_embedded_context_at_image_tokens():
     cfg = DitConfig(dim=32, layers=1, heads=2, ffn_dim=64, freq_dim=16, text_dim=16, text_len=6, image_tokens=3,
                     action_hidden=16, image_attention="separate")
     torch.manual_seed(0)
-    dit = perturb(WorldActionDiT(cfg, 4, 8, 2, 4, (5, 2, 4), (1, 2, 2)).double(), 1)
-    g = torch.Generator().manual_seed(2)
-    x = {"prefix": torch.randn(1, 4, 32, generator=g, dtype=torch.float64),
-         "video": torch.randn(1, 4, 5, 2, 4, generator=g, dtype=torch.float64),
-         "actions": torch.randn(1, 8, 8, generator=g, dtype=torch.float64),
-         "sigma_blocks": torch.rand(1, 3, generator=g, dtype=torch.float64),
-         "context": torch.randn(1, 9, 16, generator=g, dtype=torch.float64)}
+    dit = perturb(tiny_dit(cfg).double(), 1)
+    x = tiny_inputs(2, context_len=9)
     same_image = x["context"].clone()
     same_image[:, :3] = same_image[:, :1]  # three equal image tokens: any image keys give a uniform softmax
 
@@ -243,7 +250,7 @@ def test_separate_image_attention_splits_the_embedded_context_at_image_tokens():
         assert run_with_and_without_image_keys(same_image) < 1e-12  # k_img reads the first 3 tokens only ...
         assert run_with_and_without_image_keys(x["context"]) > 1e-6  # ... and those alone
     with pytest.raises(ValueError, match="image_tokens"):  # CLIP tokens must be the count the split assumes
-        clip_dit = WorldActionDiT(cfg, 4, 8, 2, 4, (5, 2, 4), (1, 2, 2), clip_dim=12).double()
+        clip_dit = tiny_dit(cfg, clip_dim=12).double()
         clip_dit(**x, clip=torch.zeros(1, 5, 12, dtype=torch.float64))
 
 
@@ -365,7 +372,7 @@ DZ = DitConfig(dim=32, layers=2, heads=2, ffn_dim=64, freq_dim=16, text_dim=16, 
 
 def dreamzero_dit(seed: int) -> WorldActionDiT:
     torch.manual_seed(seed)
-    return perturb(WorldActionDiT(DZ, 4, 8, 2, 4, (5, 2, 4), (1, 2, 2), clip_dim=12), seed + 100)
+    return perturb(tiny_dit(DZ, clip_dim=12), seed + 100)
 
 
 def test_dreamzero_action_encoder_and_decoder_layout_and_values():

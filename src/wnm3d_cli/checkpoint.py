@@ -16,6 +16,7 @@ newest complete step checkpoint, pruning, the shared loop) is training's and liv
 
 from __future__ import annotations
 
+import hashlib
 import json
 import re
 from dataclasses import asdict, dataclass
@@ -47,10 +48,20 @@ class Checkpoint:
     def variant(self) -> str:
         return self.config["variant"]
 
-    def recipe(self) -> Recipe:
+    def recipe(self, what: str | None = None) -> Recipe:
+        """The recipe the checkpoint was trained under; one that is not a valid recipe (an unknown
+        or ill-typed key) is a one-line UserError naming ``what`` (the flag that gave the checkpoint;
+        default its path). An unreadable file was refused by :func:`open_checkpoint` already."""
         import tomllib
 
-        return recipe_from_dict(tomllib.loads((self.path / "recipe.toml").read_text()))
+        try:
+            return recipe_from_dict(tomllib.loads((self.path / "recipe.toml").read_text()))
+        except UserError as exc:
+            raise UserError(f"{what or self.path}: its recipe.toml is invalid ({exc})") from None
+
+    def config_digest(self) -> str:
+        """The first 16 hex digits of ``config.json``'s sha256: what names the checkpoint in results."""
+        return hashlib.sha256((self.path / "config.json").read_bytes()).hexdigest()[:16]
 
     def action_stats(self) -> dict[str, Any]:
         return json.loads((self.path / "action_stats.json").read_text())

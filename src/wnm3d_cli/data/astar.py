@@ -27,7 +27,7 @@ import pyarrow as pa
 from ..expert import ExpertPlan
 from ..recipe import Recipe
 from ..sim.render import FrameBuffers, render_threads
-from ..tasks.benchmark import open_benchmark
+from ..tasks.benchmark import Benchmark, open_benchmark
 from ..tasks.episodes import Episode
 from . import schema
 from .images import depth_mm, encode_rgb_batch
@@ -82,7 +82,7 @@ def produce_shard(recipe: Recipe, job: ShardJob, timings: dict[str, float] | Non
     episodes: dict[str, list] = {f.name: [] for f in schema.EPISODES}
     frame_episode, frame_index, frame_pose, images, depths, routes = [], [], [], [], [], []
     buffers = FrameBuffers()  # each trajectory is encoded before the next is rendered into the same memory
-    for task_id, task, plan in _planned(recipe, range(job.start, job.stop), clock, prefetch):
+    for task_id, task, plan in _planned(bench, recipe, range(job.start, job.stop), clock, prefetch):
         poses = np.column_stack([plan.points, plan.headings])
         scene = bench.scene(task.scene_id)
         with clock("rendering"):
@@ -125,8 +125,7 @@ def produce_shard(recipe: Recipe, job: ShardJob, timings: dict[str, float] | Non
     return tables
 
 
-def _plan_task(recipe: Recipe, task_id: int, clock: _Clock):
-    bench = open_benchmark(recipe)
+def _plan_task(bench: Benchmark, recipe: Recipe, task_id: int, clock: _Clock):
     with clock("sampling"):
         task = bench.training_task(task_id)
     with clock("planning"):  # homes: the sampler's own plan, unless the recipe's expert differs from the default
@@ -134,18 +133,19 @@ def _plan_task(recipe: Recipe, task_id: int, clock: _Clock):
     return task_id, task, plan
 
 
-def _planned(recipe: Recipe, task_ids: range, clock: _Clock, prefetch: bool) -> Iterator[tuple[int, Episode, ExpertPlan]]:
+def _planned(bench: Benchmark, recipe: Recipe, task_ids: range, clock: _Clock,
+             prefetch: bool) -> Iterator[tuple[int, Episode, ExpertPlan]]:
     """(task id, task, plan) in order; with `prefetch`, task i + 1 is planned while task i is used."""
     if not prefetch or len(task_ids) < 2:
         for task_id in task_ids:
-            yield _plan_task(recipe, task_id, clock)
+            yield _plan_task(bench, recipe, task_id, clock)
         return
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="wnm3d-plan") as pool:
-        ahead = pool.submit(_plan_task, recipe, task_ids[0], clock)
+        ahead = pool.submit(_plan_task, bench, recipe, task_ids[0], clock)
         for nxt in list(task_ids[1:]) + [None]:
             current = ahead.result()
             if nxt is not None:
-                ahead = pool.submit(_plan_task, recipe, nxt, clock)
+                ahead = pool.submit(_plan_task, bench, recipe, nxt, clock)
             yield current
 
 

@@ -506,13 +506,12 @@ def parameter_groups(encoder: nn.Module) -> dict[str, int]:
 # inputs and targets
 
 
-def prepare_geometry_input(frames, size: int) -> torch.Tensor:
-    """History frames -> the encoder's square input in [-1, 1].
+def channels_first_frames(frames) -> torch.Tensor:
+    """The frames a geometry encoder accepts, as a tensor ``[..., 3, H, W]`` of their own dtype.
 
-    Accepts uint8 RGB ``[..., H, W, 3]`` (numpy or torch, the simulator's layout) or a float tensor
-    ``[..., 3, H, W]`` already in [-1, 1] (the backbone's layout). Frames are resized (not cropped)
-    to `size` x `size` with antialiased bilinear filtering, as the paper resizes its 160x320 history to
-    512x512 for VGGT-Omega.
+    uint8 RGB ``[..., H, W, 3]`` (numpy or torch, the simulator's layout) or a float tensor
+    ``[..., 3, H, W]`` in [-1, 1] (the backbone's layout); anything else is a one-line UserError.
+    Each encoder then maps the values to its own range.
     """
     if isinstance(frames, np.ndarray):
         frames = torch.from_numpy(np.ascontiguousarray(frames))
@@ -521,13 +520,22 @@ def prepare_geometry_input(frames, size: int) -> torch.Tensor:
     if frames.dtype == torch.uint8:
         if frames.dim() < 3 or frames.shape[-1] != 3:
             raise UserError(f"uint8 geometry frames must be [..., H, W, 3], got {tuple(frames.shape)}")
-        x = to_unit(frames.movedim(-1, -3))
-    elif frames.is_floating_point():
+        return frames.movedim(-1, -3)
+    if frames.is_floating_point():
         if frames.dim() < 3 or frames.shape[-3] != 3:
-            raise UserError(f"float geometry frames must be [..., 3, H, W], got {tuple(frames.shape)}")
-        x = frames.float()
-    else:
-        raise UserError(f"geometry frames must be uint8 or float, got {frames.dtype}")
+            raise UserError(f"float geometry frames must be [..., 3, H, W] in [-1, 1], got {tuple(frames.shape)}")
+        return frames
+    raise UserError(f"geometry frames must be uint8 or float, got {frames.dtype}")
+
+
+def prepare_geometry_input(frames, size: int) -> torch.Tensor:
+    """History frames (:func:`channels_first_frames`) -> the encoder's square input in [-1, 1].
+
+    Frames are resized (not cropped) to `size` x `size` with antialiased bilinear filtering, as the
+    paper resizes its 160x320 history to 512x512 for VGGT-Omega.
+    """
+    x = channels_first_frames(frames)
+    x = to_unit(x) if x.dtype == torch.uint8 else x.float()
     lead = x.shape[:-3]
     x = x.reshape(-1, *x.shape[-3:])
     if x.shape[-2:] != (size, size):

@@ -48,14 +48,13 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from ..errors import UserError
 from ..recipe import GeometryConfig
-from .geometry import GeometryOutput, LayerScale, LevelGridEncoder, Mlp, PatchEmbed
+from .geometry import GeometryOutput, LayerScale, LevelGridEncoder, Mlp, PatchEmbed, channels_first_frames
 
 ROPE_BASE = 100.0  # DINOv3's and VGGT-Omega's RoPE base
 LAYER_SCALE_INIT = 1e-5
@@ -297,20 +296,8 @@ def prepare_vggt_omega_input(frames, size: int) -> torch.Tensor:
     antialiasing (PIL's filter, which VGGT-Omega's loader uses; PIL rounds to uint8 after resizing, this
     does not) and clamped to [0, 1].
     """
-    if isinstance(frames, np.ndarray):
-        frames = torch.from_numpy(np.ascontiguousarray(frames))
-    if not isinstance(frames, torch.Tensor):
-        raise UserError(f"geometry frames must be an array or tensor, got {type(frames).__name__}")
-    if frames.dtype == torch.uint8:
-        if frames.dim() < 3 or frames.shape[-1] != 3:
-            raise UserError(f"uint8 geometry frames must be [..., H, W, 3], got {tuple(frames.shape)}")
-        x = frames.movedim(-1, -3).float() / 255.0
-    elif frames.is_floating_point():
-        if frames.dim() < 3 or frames.shape[-3] != 3:
-            raise UserError(f"float geometry frames must be [..., 3, H, W] in [-1, 1], got {tuple(frames.shape)}")
-        x = (frames.float() + 1.0) * 0.5
-    else:
-        raise UserError(f"geometry frames must be uint8 or float, got {frames.dtype}")
+    x = channels_first_frames(frames)
+    x = x.float() / 255.0 if x.dtype == torch.uint8 else (x.float() + 1.0) * 0.5
     lead = x.shape[:-3]
     x = x.reshape(-1, *x.shape[-3:]).contiguous()
     if x.shape[-2:] != (size, size):

@@ -8,7 +8,6 @@ history views as the learned policy does. `build_agent` is the one place that tu
 
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
@@ -184,12 +183,7 @@ def inspect_bc(path: str | Path, recipe: Recipe | None = None) -> BcSpec:
     kind = checkpoint_kind(ckpt.config)
     if kind != BC_AGENT:
         raise UserError(f"{what} is a {kind} checkpoint, not a bc checkpoint (from `wnm3d bc-train`)")
-    try:
-        ckpt_recipe = ckpt.recipe()
-    except UserError as exc:
-        raise UserError(f"{what}: its recipe.toml is invalid ({exc})") from None
-    except (OSError, ValueError) as exc:
-        raise UserError(f"{what}: its recipe.toml is unreadable ({exc})") from None
+    ckpt_recipe = ckpt.recipe(what)
     if recipe is not None and bc_view(recipe) != bc_view(ckpt_recipe):
         raise UserError(f"{what} was trained under another recipe ({first_difference(bc_view(ckpt_recipe), bc_view(recipe))})")
     recipe = recipe if recipe is not None else ckpt_recipe
@@ -201,8 +195,7 @@ def inspect_bc(path: str | Path, recipe: Recipe | None = None) -> BcSpec:
     normalizer = ActionNormalizer.from_dict(ckpt.action_stats())
     if normalizer.dims != m.action_dims:
         raise UserError(f"{what}: action_stats.json has {normalizer.dims} dims, the model {m.action_dims}")
-    digest = hashlib.sha256((ckpt.path / "config.json").read_bytes()).hexdigest()[:16]
-    return BcSpec(ckpt.path.resolve(), recipe, ckpt_recipe, dict(ckpt.config), digest)
+    return BcSpec(ckpt.path.resolve(), recipe, ckpt_recipe, dict(ckpt.config), ckpt.config_digest())
 
 
 class BcAgent:

@@ -18,7 +18,6 @@ replanning index), so a plan does not depend on which other episodes share its b
 
 from __future__ import annotations
 
-import hashlib
 import itertools
 import time
 from dataclasses import dataclass
@@ -87,12 +86,7 @@ def inspect_policy(path: str | Path, recipe: Recipe | None = None, variant: str 
     what = f"--policy {path}"
     ckpt = open_checkpoint(path)
     require_world_model(ckpt, what)
-    try:
-        ckpt_recipe = ckpt.recipe()
-    except UserError as exc:
-        raise UserError(f"{what}: its recipe.toml is invalid ({exc})") from None
-    except (OSError, ValueError) as exc:
-        raise UserError(f"{what}: its recipe.toml is unreadable ({exc})") from None
+    ckpt_recipe = ckpt.recipe(what)
     if variant is not None and variant != ckpt_recipe.model.variant:
         raise UserError(f"{what} is a WNM-{ckpt_recipe.model.variant.upper()} checkpoint, "
                         f"not WNM-{variant.upper()} (--variant)")
@@ -117,8 +111,7 @@ def inspect_policy(path: str | Path, recipe: Recipe | None = None, variant: str 
     if normalizer.dims != m.action_dims or normalizer.width != m.action_width:
         raise UserError(f"{what}: action_stats.json has {normalizer.dims} dims of width {normalizer.width}, "
                         f"the model {m.action_dims} of width {m.action_width}")
-    digest = hashlib.sha256((ckpt.path / "config.json").read_bytes()).hexdigest()[:16]
-    return PolicySpec(ckpt.path.resolve(), recipe, ckpt_recipe, dict(ckpt.config), digest, files)
+    return PolicySpec(ckpt.path.resolve(), recipe, ckpt_recipe, dict(ckpt.config), ckpt.config_digest(), files)
 
 
 # ---- one batched planning call ------------------------------------------------------------

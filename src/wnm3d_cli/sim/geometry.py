@@ -86,6 +86,16 @@ def local_increments(poses, index: int, horizon: int) -> np.ndarray:
     return out
 
 
+def focal_from_fov(size: int, fov_deg: float) -> float:
+    """The focal length in pixels of a pinhole whose `size` pixels span `fov_deg` degrees."""
+    return 0.5 * size / math.tan(math.radians(fov_deg) / 2.0)
+
+
+def fov_from_focal(size: int, focal: float) -> float:
+    """The field of view in degrees that `size` pixels span at focal length `focal` (pixels)."""
+    return math.degrees(2.0 * math.atan(0.5 * size / focal))
+
+
 def pinhole_intrinsics(focal: float, height: int, width: int) -> np.ndarray:
     """3x3 K of a square-pixel pinhole in the OpenCV convention, pixel (0, 0)'s centre at image
     coordinate (0, 0): u = f X/Z + (W - 1)/2 (the raycaster's and the splat renderer's cameras)."""

@@ -36,7 +36,7 @@ from scipy import ndimage
 
 from ..errors import UserError
 from ..recipe import SimConfig
-from .geometry import pinhole_intrinsics
+from .geometry import focal_from_fov, fov_from_focal, pinhole_intrinsics
 from .scene import WALL_HEIGHT_M, Scene
 from .textures import KIND_FURNITURE, LEVELS, SKIRTING_M, TEXTURE_LOG2, scene_materials, texture_bank
 
@@ -80,11 +80,11 @@ class Camera:
 
     @property
     def focal(self) -> float:
-        return 0.5 * self.width / math.tan(math.radians(self.hfov_deg) / 2.0)
+        return focal_from_fov(self.width, self.hfov_deg)
 
     @property
     def vfov_deg(self) -> float:
-        return math.degrees(2.0 * math.atan(0.5 * self.height / self.focal))
+        return fov_from_focal(self.height, self.focal)
 
     def intrinsics(self) -> np.ndarray:
         """3x3 K in the OpenCV convention (pixel (0, 0)'s centre at (0, 0)): u = fx X/Z + cx."""

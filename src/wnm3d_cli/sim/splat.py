@@ -47,7 +47,7 @@ import numpy as np
 from numba import njit, prange
 
 from ..errors import UserError
-from .geometry import pinhole_intrinsics
+from .geometry import focal_from_fov, fov_from_focal, pinhole_intrinsics
 
 # the same choice as render.py: numba's default OpenMP layer would load a second libgomp beside
 # torch's; an explicit NUMBA_THREADING_LAYER still wins
@@ -129,11 +129,11 @@ class SplatCamera:
 
     @property
     def focal(self) -> float:
-        return 0.5 * self.height / math.tan(math.radians(self.vfov_deg) / 2.0)
+        return focal_from_fov(self.height, self.vfov_deg)
 
     @property
     def hfov_deg(self) -> float:
-        return math.degrees(2.0 * math.atan(0.5 * self.width / self.focal))
+        return fov_from_focal(self.width, self.focal)
 
     def intrinsics(self) -> np.ndarray:
         """3x3 K, pixel (0, 0)'s centre at (0, 0): u = f X/Z + (W-1)/2."""

@@ -150,7 +150,7 @@ class GrpoTrainer:
         g = recipe.grpo
         self.init = open_checkpoint(settings.init)
         require_world_model(self.init, f"--init {settings.init}")
-        check_compatible(self.init.recipe(), recipe, f"--init {settings.init}")
+        check_compatible(self.init.recipe(f"--init {settings.init}"), recipe, f"--init {settings.init}")
         self.normalizer = ActionNormalizer.from_dict(self.init.action_stats())
         reader = DatasetReader(settings.data, recipe, kinds=("dagger",))
         # under the umT5 / CLIP context the records' stored context (encode-context; refused when absent) and its

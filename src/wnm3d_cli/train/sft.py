@@ -99,7 +99,7 @@ class SftTrainer:
         self.init = open_checkpoint(settings.init) if settings.init is not None else None
         if self.init is not None:
             require_world_model(self.init, f"--init {settings.init}")
-            check_compatible(self.init.recipe(), recipe, f"--init {settings.init}")
+            check_compatible(self.init.recipe(f"--init {settings.init}"), recipe, f"--init {settings.init}")
             self.normalizer = ActionNormalizer.from_dict(self.init.action_stats())
         else:
             self.normalizer = self.readers[0].normalizer(m.action_scale, m.action_width)

@@ -39,7 +39,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ..errors import UserError
-from .files import DerivedFile, TensorFile, open_tensors
+from .files import DerivedFile, TensorFile, open_tensors, pipeline_subfolder
 from .hf import building, require_transformers
 from .load import LoadReport, load_mapped, rename_path
 
@@ -203,14 +203,6 @@ def clip_state_dict(vision: nn.Module, naming: str = "wan") -> dict[str, Tensor]
     return out
 
 
-def resolve_clip_path(path: str | Path) -> Path:
-    """A diffusers pipeline folder means its ``image_encoder/``; anything else is read as given."""
-    path = Path(path)
-    if path.is_dir() and (path / "image_encoder").is_dir() and not any(path.glob("*.safetensors*")):
-        return path / "image_encoder"
-    return path
-
-
 def load_clip(vision: nn.Module, path: str | Path, random_prefixes: tuple[str, ...] = (),
               strict: bool = True) -> LoadReport:
     """Load the image tower of a Wan-, open_clip- or transformers-named CLIP checkpoint into ``vision``.
@@ -218,7 +210,7 @@ def load_clip(vision: nn.Module, path: str | Path, random_prefixes: tuple[str, .
     ``vision`` is a ``CLIPVisionModel`` (:func:`clip_vision`). Tower keys the file leaves unfilled
     refuse the load unless under ``random_prefixes``; on a meta-device ``vision`` only the report is made.
     """
-    view, naming, unused = clip_view(open_tensors(resolve_clip_path(path)), module_prefix(vision))
+    view, naming, unused = clip_view(open_tensors(pipeline_subfolder(path, "image_encoder")), module_prefix(vision))
     return load_mapped(vision, view, _same, component="image_encoder", naming=naming,
                        random_prefixes=random_prefixes, strict=strict, ignored=unused)
 

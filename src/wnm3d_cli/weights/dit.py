@@ -30,7 +30,7 @@ from torch import nn
 
 from ..errors import UserError
 from ..models.dit import IMAGE_ATTENTION, wan22_state_keys
-from .files import DerivedFile, TensorFile, open_tensors, write_sharded
+from .files import DerivedFile, TensorFile, open_tensors, pipeline_subfolder, write_sharded
 from .load import LoadReport, load_mapped, under
 
 NAMINGS = ("wan", "diffusers", "dreamzero")
@@ -137,14 +137,6 @@ def _dreamzero_view(file: TensorFile) -> tuple[TensorFile, dict[str, int]]:
     return DerivedFile(file, derive), ignored
 
 
-def resolve_dit_path(path: str | Path) -> Path:
-    """A diffusers pipeline folder means its ``transformer/``; anything else is read as given."""
-    path = Path(path)
-    if path.is_dir() and (path / "transformer").is_dir() and not any(path.glob("*.safetensors*")):
-        return path / "transformer"
-    return path
-
-
 def load_dit(dit: nn.Module, path: str | Path, random_prefixes: tuple[str, ...] = (),
              strict: bool = True) -> LoadReport:
     """Load a Wan-, diffusers- or DreamZero-named transformer checkpoint into ``dit`` (a WorldActionDiT).
@@ -154,7 +146,7 @@ def load_dit(dit: nn.Module, path: str | Path, random_prefixes: tuple[str, ...] 
     does not fill refuses the load (see ``weights.load``). On a meta-device ``dit`` only the report
     is made.
     """
-    file = open_tensors(resolve_dit_path(path))
+    file = open_tensors(pipeline_subfolder(path, "transformer"))
     naming = dit_naming(file)
     ignored: dict[str, int] = {}
     if naming == "dreamzero":

@@ -110,6 +110,15 @@ def _open_torch(path: Path) -> TensorFile:
     return TensorFile(path, {k: tuple(v.shape) for k, v in state.items()}, {}, {}, raw=state)
 
 
+def pipeline_subfolder(path: str | Path, component: str) -> Path:
+    """A diffusers pipeline folder (sub-folders, no weights of its own) means its ``component/``
+    (``transformer``, ``vae``, ``text_encoder``, ``image_encoder``); anything else is read as given."""
+    path = Path(path)
+    if path.is_dir() and (path / component).is_dir() and not any(path.glob("*.safetensors*")):
+        return path / component
+    return path
+
+
 def open_tensors(path: str | Path) -> TensorFile:
     """Open a checkpoint: a folder with one ``*.safetensors.index.json`` (or one ``*.safetensors``),
     an index file, a ``.safetensors`` file, or a ``.pth`` / ``.pt`` state dict (weights only)."""

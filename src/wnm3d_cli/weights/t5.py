@@ -32,7 +32,7 @@ import torch
 from torch import Tensor, nn
 
 from ..errors import UserError
-from .files import DerivedFile, TensorFile, open_tensors
+from .files import DerivedFile, TensorFile, open_tensors, pipeline_subfolder
 from .hf import building, require_transformers
 from .load import LoadReport, load_mapped, rename_path
 
@@ -114,14 +114,6 @@ def umt5_view(file: TensorFile) -> tuple[DerivedFile, str]:
     return DerivedFile(file, derive), naming
 
 
-def resolve_umt5_path(path: str | Path) -> Path:
-    """A diffusers pipeline folder means its ``text_encoder/``; anything else is read as given."""
-    path = Path(path)
-    if path.is_dir() and (path / "text_encoder").is_dir() and not any(path.glob("*.safetensors*")):
-        return path / "text_encoder"
-    return path
-
-
 def load_umt5(encoder: nn.Module, path: str | Path, random_prefixes: tuple[str, ...] = (),
               strict: bool = True) -> LoadReport:
     """Load a Wan- or transformers-named umT5 encoder checkpoint into ``encoder`` (a ``UMT5EncoderModel``).
@@ -129,7 +121,7 @@ def load_umt5(encoder: nn.Module, path: str | Path, random_prefixes: tuple[str, 
     Any module key the file leaves unfilled refuses the load unless it lies under ``random_prefixes``
     (see ``weights.load``); on a meta-device ``encoder`` only the report is made.
     """
-    view, naming = umt5_view(open_tensors(resolve_umt5_path(path)))
+    view, naming = umt5_view(open_tensors(pipeline_subfolder(path, "text_encoder")))
     return load_mapped(encoder, view, _same, component="text_encoder", naming=naming,
                        random_prefixes=random_prefixes, strict=strict)
 

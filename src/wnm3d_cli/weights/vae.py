@@ -33,7 +33,7 @@ import torch
 from torch import nn
 
 from ..errors import UserError
-from .files import TensorFile, open_tensors
+from .files import TensorFile, open_tensors, pipeline_subfolder
 from .load import LoadReport, load_mapped
 
 LATENTS_FILE = Path(__file__).with_name("wan22_vae_latents.json")
@@ -115,14 +115,6 @@ def _config_stats(weights: Path) -> tuple[torch.Tensor, torch.Tensor] | None:
     return torch.tensor(mean, dtype=torch.float32), torch.tensor(std, dtype=torch.float32)
 
 
-def resolve_vae_path(path: str | Path) -> Path:
-    """A diffusers pipeline folder means its ``vae/``; anything else is read as given."""
-    path = Path(path)
-    if path.is_dir() and (path / "vae").is_dir() and not any(path.glob("*.safetensors*")):
-        return path / "vae"
-    return path
-
-
 def load_vae(vae: nn.Module, path: str | Path, random_prefixes: tuple[str, ...] = (),
              latent_stats: tuple[torch.Tensor, torch.Tensor] | None = None, strict: bool = True) -> LoadReport:
     """Load a Wan2.2 VAE (``Wan2.2_VAE.pth`` or a diffusers folder) into ``vae`` (a CausalVideoVAE).
@@ -131,7 +123,7 @@ def load_vae(vae: nn.Module, path: str | Path, random_prefixes: tuple[str, ...] 
     ``latent_stats``, else from a diffusers ``config.json`` beside the weights, else (Wan naming)
     from the package's Wan2.2 values; a length other than the model's latent channels is a mismatch.
     """
-    path = resolve_vae_path(path)
+    path = pipeline_subfolder(path, "vae")
     file = open_tensors(path)
     naming = vae_naming(file)
     stats, source = latent_stats, "the caller"
